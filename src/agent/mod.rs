@@ -1,0 +1,1 @@
+//! The material agent: the prompt image and text, and a tolerant parser of its replies.

@@ -1,0 +1,1 @@
+//! The content-addressed store: blobs, action entries, keys, locks, the run ledger, gc and verify.

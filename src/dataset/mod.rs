@@ -1,0 +1,1 @@
+//! Dataset adapters: turn a dataset description into items with stable ids.

@@ -1,0 +1,1 @@
+//! The scheduler: items x stages in DAG order, in parallel, with failure isolation and progress.

@@ -1,0 +1,1 @@
+//! Meshes, UV unwrapping, the BVH, cameras and ray casting.

@@ -1,0 +1,1 @@
+//! Image buffers and filters: masks, median, morphology, connected components.

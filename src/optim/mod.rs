@@ -1,0 +1,1 @@
+//! Losses, Adam and schedules for fitting materials and lights.

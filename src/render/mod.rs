@@ -1,0 +1,1 @@
+//! Renderers: the exemplar render, the differentiable scene renderer, relighting.

@@ -1,0 +1,1 @@
+//! Adapters to the external AI services and their labelled offline backends.

@@ -1,0 +1,1 @@
+//! The Stage trait, artefact types and the registry of stage kinds.

@@ -1,0 +1,1 @@
+//! Workflow files: the TOML schema, and its validation into an immutable DAG.
