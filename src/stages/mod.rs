@@ -1,1 +1,32 @@
-//! One module per stage kind.
+//! One module per stage kind, and the explicit registry of all of them.
+//!
+//! To add a kind: implement [`StageKind`](crate::stage::StageKind) in a module
+//! here and add one line to [`registry`]. `texpro-flow stages` and the README's
+//! stage table are generated from this list.
+
+pub mod command;
+
+use std::sync::OnceLock;
+
+use crate::stage::{Kind, Registry};
+
+/// Every stage kind this build knows.
+pub fn registry() -> &'static Registry {
+    static REGISTRY: OnceLock<Registry> = OnceLock::new();
+    REGISTRY.get_or_init(|| {
+        Registry::new(vec![Box::new(Kind::<command::Command>::new())])
+            .expect("stage kind names are unique")
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn registry_builds_and_documents_every_kind() {
+        let registry = super::registry();
+        assert!(registry.get("command").is_some());
+        for kind in registry.kinds() {
+            assert!(!kind.doc().is_empty(), "kind `{}` has no doc", kind.kind());
+        }
+    }
+}
