@@ -1,24 +1,711 @@
-//! The command line: clap subcommands that call into the library.
+//! The command line: clap subcommands that call into the library, print, and
+//! choose exit codes (0 success, 1 failed items or corruption, 2 invalid
+//! workflow or usage).
 
-use clap::{Parser, Subcommand};
+use std::io::Write;
+use std::path::PathBuf;
+use std::sync::atomic::Ordering;
 
-/// texpro-flow: text-guided PBR texturing as a cached workflow.
+use clap::{Args, Parser, Subcommand};
+
+use crate::exec::{self, ProgressMode, RunOptions, Session};
+use crate::workflow::{Overrides, Workflow};
+
+/// texpro-flow: text-guided PBR texturing with procedural materials, as a
+/// cached workflow of stages.
 #[derive(Debug, Parser)]
-#[command(name = "texpro-flow", version, about)]
+#[command(name = "texpro-flow", version, about, max_term_width = 100)]
 pub struct Cli {
+    /// Print only failures and the final summary.
+    #[arg(short, long, global = true)]
+    pub quiet: bool,
     #[command(subcommand)]
     pub command: Command,
 }
 
+/// The workflow file and its overrides, shared by most subcommands.
+#[derive(Debug, Args)]
+pub struct WorkflowArgs {
+    /// The workflow file (TOML).
+    pub workflow: PathBuf,
+    /// Override a value: `stage.X.params.k=v`, `dataset.sample=20`, `workflow.seed=3`.
+    #[arg(long = "set", value_name = "KEY=VALUE")]
+    pub set: Vec<String>,
+    /// Swap a service's backend: `agent=mock`, `diffusion=synthetic`.
+    #[arg(long = "service", value_name = "NAME=PROTOCOL")]
+    pub service: Vec<String>,
+}
+
+/// Item selection, shared by `run` and `plan`.
+#[derive(Debug, Args)]
+pub struct SelectArgs {
+    /// Only these items (comma-separated ids).
+    #[arg(long, value_delimiter = ',', value_name = "ID,..")]
+    pub items: Vec<String>,
+    /// At most N items.
+    #[arg(long, value_name = "N")]
+    pub limit: Option<usize>,
+    /// Run this stage and what it needs, nothing after it.
+    #[arg(long, value_name = "STAGE")]
+    pub until: Option<String>,
+    /// Only shard I of N (items partitioned by a hash of their id).
+    #[arg(long, value_name = "I/N", value_parser = parse_shard)]
+    pub shard: Option<(usize, usize)>,
+}
+
 #[derive(Debug, Subcommand)]
 pub enum Command {
-    /// Print every stage kind with its params.
-    Stages,
+    /// Run a workflow: every item through every stage, cached.
+    Run {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        #[command(flatten)]
+        select: SelectArgs,
+        /// Worker threads (default: all cores).
+        #[arg(long, short = 'j', value_name = "N")]
+        jobs: Option<usize>,
+        /// Stop starting new stages after the first failure.
+        #[arg(long)]
+        fail_fast: bool,
+        /// Print a JSON summary as the last line of stdout.
+        #[arg(long)]
+        json: bool,
+    },
+    /// Dry run: per item and stage, cached or to run, and why.
+    Plan {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        #[command(flatten)]
+        select: SelectArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Progress of a workflow across all its runs and shards.
+    Status {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        #[arg(long)]
+        json: bool,
+    },
+    /// A stage's key, field by field, and what changed since its cached entry.
+    Explain {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        #[arg(long)]
+        item: Option<String>,
+        #[arg(long)]
+        stage: String,
+    },
+    /// A stage's outputs as paths in the store.
+    Show {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        #[arg(long)]
+        item: Option<String>,
+        #[arg(long)]
+        stage: String,
+        #[arg(long)]
+        json: bool,
+    },
+    /// The stage graph in Graphviz DOT.
+    Graph {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+    },
+    /// Every stage kind with its inputs, outputs, params, defaults and docs.
+    Stages {
+        #[arg(long)]
+        json: bool,
+        /// As a Markdown reference (the README's stage table).
+        #[arg(long)]
+        markdown: bool,
+    },
+    /// Re-hash the store; exit 1 on corruption, naming the bad entries.
+    Verify {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+    },
+    /// Remove what no entry needs; with --max-size, least recently used entries
+    /// too (never what the latest run of a workflow needs).
+    Gc {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Size cap for the blobs, e.g. `20G`.
+        #[arg(long, value_name = "SIZE")]
+        max_size: Option<String>,
+    },
+}
+
+fn parse_shard(text: &str) -> Result<(usize, usize), String> {
+    let (i, n) = text
+        .split_once('/')
+        .ok_or_else(|| format!("`{text}`: expected I/N, e.g. 0/4"))?;
+    let i: usize = i
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{text}`: I is not a number"))?;
+    let n: usize = n
+        .trim()
+        .parse()
+        .map_err(|_| format!("`{text}`: N is not a number"))?;
+    if n == 0 || i >= n {
+        return Err(format!("`{text}`: expected 0 <= I < N"));
+    }
+    Ok((i, n))
+}
+
+/// Exit code for an invalid workflow or usage.
+pub const EXIT_INVALID: i32 = 2;
+
+fn load(args: &WorkflowArgs) -> Result<Workflow, i32> {
+    let overrides = Overrides {
+        set: args.set.clone(),
+        services: args.service.clone(),
+    };
+    Workflow::load(&args.workflow, &overrides).map_err(|errors| {
+        eprintln!("{errors}");
+        EXIT_INVALID
+    })
+}
+
+fn options(select: &SelectArgs) -> RunOptions {
+    RunOptions {
+        items: select.items.clone(),
+        limit: select.limit,
+        until: select.until.clone(),
+        shard: select.shard,
+        ..Default::default()
+    }
+}
+
+fn open<'w>(workflow: &'w Workflow, options: &RunOptions) -> Result<Session<'w>, i32> {
+    Session::open(workflow, options).map_err(|err| {
+        eprintln!("error: {err}");
+        match err {
+            exec::SessionError::Store(_) => 1,
+            _ => EXIT_INVALID,
+        }
+    })
 }
 
 /// Runs the parsed command line; returns the process exit code.
 pub fn run(cli: Cli) -> anyhow::Result<i32> {
-    match cli.command {
-        Command::Stages => Ok(0),
+    let quiet = cli.quiet;
+    let code = match cli.command {
+        Command::Run {
+            workflow,
+            select,
+            jobs,
+            fail_fast,
+            json,
+        } => cmd_run(&workflow, &select, jobs, fail_fast, json, quiet),
+        Command::Plan {
+            workflow,
+            select,
+            json,
+        } => cmd_plan(&workflow, &select, json),
+        Command::Status { workflow, json } => cmd_status(&workflow, json),
+        Command::Explain {
+            workflow,
+            item,
+            stage,
+        } => cmd_explain(&workflow, item.as_deref(), &stage),
+        Command::Show {
+            workflow,
+            item,
+            stage,
+            json,
+        } => cmd_show(&workflow, item.as_deref(), &stage, json),
+        Command::Graph { workflow } => match load(&workflow) {
+            Ok(wf) => {
+                print!("{}", wf.to_dot());
+                0
+            }
+            Err(code) => code,
+        },
+        Command::Stages { json, markdown } => cmd_stages(json, markdown),
+        Command::Verify { workflow } => cmd_verify(&workflow),
+        Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
+    };
+    Ok(code)
+}
+
+fn install_ctrlc() {
+    let _ = ctrlc::set_handler(|| {
+        let cancel = exec::cancel_flag();
+        if cancel.swap(true, Ordering::SeqCst) {
+            eprintln!("interrupted again: exiting now");
+            std::process::exit(130);
+        }
+        eprintln!("interrupting: waiting for running stages to stop (Ctrl-C again to exit now)");
+    });
+}
+
+fn cmd_run(
+    args: &WorkflowArgs,
+    select: &SelectArgs,
+    jobs: Option<usize>,
+    fail_fast: bool,
+    json: bool,
+    quiet: bool,
+) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    install_ctrlc();
+    let mut options = options(select);
+    options.jobs = jobs;
+    options.fail_fast = fail_fast;
+    options.progress = if quiet || json {
+        ProgressMode::Quiet
+    } else {
+        ProgressMode::Auto
+    };
+    let summary = match exec::run(&workflow, &options) {
+        Ok(summary) => summary,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return match err {
+                exec::SessionError::Store(_) => 1,
+                _ => EXIT_INVALID,
+            };
+        }
+    };
+    if !summary.failures.is_empty() {
+        eprintln!("\n{} failure(s):", summary.failures.len());
+        let width = summary
+            .failures
+            .iter()
+            .map(|f| f.item.len())
+            .max()
+            .unwrap_or(4)
+            .max(4);
+        let stage_width = summary
+            .failures
+            .iter()
+            .map(|f| f.stage.len())
+            .max()
+            .unwrap_or(5)
+            .max(5);
+        eprintln!("  {:width$}  {:stage_width$}  error", "item", "stage");
+        for failure in &summary.failures {
+            let first = failure.error.lines().next().unwrap_or("");
+            eprintln!(
+                "  {:width$}  {:stage_width$}  {first}",
+                failure.item, failure.stage
+            );
+        }
     }
+    let interrupted = exec::cancel_flag().load(Ordering::Relaxed);
+    if !quiet || json {
+        eprintln!(
+            "{} items: {} ran, {} cached, {} failed, {} skipped in {:.2} s{}",
+            summary.items,
+            summary.ran,
+            summary.cached,
+            summary.failed,
+            summary.skipped,
+            summary.duration_s,
+            if interrupted { " (interrupted)" } else { "" }
+        );
+    }
+    if json {
+        let text = serde_json::to_string(&summary).unwrap_or_default();
+        let mut out = std::io::stdout().lock();
+        let _ = writeln!(out, "{text}");
+    }
+    if interrupted {
+        130
+    } else if summary.failed > 0 {
+        1
+    } else {
+        0
+    }
+}
+
+fn cmd_plan(args: &WorkflowArgs, select: &SelectArgs, json: bool) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    let session = match open(&workflow, &options(select)) {
+        Ok(s) => s,
+        Err(code) => return code,
+    };
+    let steps = session.plan();
+    let cached = steps.iter().filter(|s| s.state == "cached").count();
+    let errors = steps.iter().filter(|s| s.state == "error").count();
+    let to_run = steps.len() - cached - errors;
+    if json {
+        let value = serde_json::json!({
+            "steps": steps,
+            "cached": cached,
+            "run": to_run,
+            "errors": errors,
+            "problems": session.problems.iter().map(|p| serde_json::json!({"item": p.item, "error": p.message})).collect::<Vec<_>>(),
+        });
+        println!("{value}");
+    } else {
+        let mut out = std::io::stdout().lock();
+        for step in &steps {
+            let reason = if step.reason.is_empty() {
+                String::new()
+            } else {
+                format!("  ({})", step.reason)
+            };
+            let _ = writeln!(
+                out,
+                "{:7} {} / {}{reason}",
+                step.state, step.item, step.stage
+            );
+        }
+        for problem in &session.problems {
+            let _ = writeln!(out, "error   {}: {}", problem.item, problem.message);
+        }
+        let _ = writeln!(
+            out,
+            "{} items, {} stage executions: {cached} cached, {to_run} to run, {errors} errors",
+            session.items.len(),
+            steps.len()
+        );
+    }
+    0
+}
+
+fn cmd_status(args: &WorkflowArgs, json: bool) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    let status = exec::plan::status(&workflow.cache_dir, &workflow.name);
+    if json {
+        println!("{}", serde_json::to_string(&status).unwrap_or_default());
+        return 0;
+    }
+    println!(
+        "workflow `{}`: {} run(s) recorded",
+        workflow.name, status.runs
+    );
+    println!(
+        "  {:16} {:>8} {:>8} {:>8} {:>8}",
+        "stage", "done", "running", "failed", "skipped"
+    );
+    for stage in &workflow.stages {
+        let s = status.stages.get(&stage.name).cloned().unwrap_or_default();
+        println!(
+            "  {:16} {:>8} {:>8} {:>8} {:>8}",
+            stage.name, s.done, s.running, s.failed, s.skipped
+        );
+    }
+    if !status.usage.is_empty() {
+        println!(
+            "paid calls: {} ({} prompt + {} completion tokens, ${:.4})",
+            status.usage.calls,
+            status.usage.prompt_tokens,
+            status.usage.completion_tokens,
+            status.usage.cost_usd
+        );
+    }
+    for failure in &status.failures {
+        println!(
+            "failed: `{}` / `{}`: {}",
+            failure.item,
+            failure.stage,
+            failure.error.lines().next().unwrap_or("")
+        );
+    }
+    0
+}
+
+fn step_for(
+    args: &WorkflowArgs,
+    item: Option<&str>,
+    stage: &str,
+) -> Result<(Workflow, exec::plan::Step), i32> {
+    let workflow = load(args)?;
+    let result = {
+        let session = open(&workflow, &RunOptions::default())?;
+        session.step(item.unwrap_or("-"), stage)
+    };
+    match result {
+        Ok(step) => Ok((workflow, step)),
+        Err(err) => {
+            eprintln!("error: {err}");
+            Err(EXIT_INVALID)
+        }
+    }
+}
+
+fn cmd_explain(args: &WorkflowArgs, item: Option<&str>, stage: &str) -> i32 {
+    let (workflow, step) = match step_for(args, item, stage) {
+        Ok(found) => found,
+        Err(code) => return code,
+    };
+    let Some(description) = &step.description else {
+        println!(
+            "stage `{stage}` of item `{}`: key unknown ({}): an upstream stage must run first",
+            step.item, step.reason
+        );
+        return 0;
+    };
+    println!("stage `{stage}` of item `{}`", step.item);
+    println!("key {}", step.key.as_deref().unwrap_or("?"));
+    let value = serde_json::to_value(description).unwrap_or_default();
+    if let serde_json::Value::Object(fields) = &value {
+        for (name, field) in fields {
+            println!("  {name}: {field}");
+        }
+    }
+    if step.state == "cached" {
+        println!("cached: nothing changed since the entry was written");
+    } else {
+        let store = match crate::cache::Store::open(&workflow.cache_dir) {
+            Ok(store) => store,
+            Err(err) => {
+                eprintln!("error: {err}");
+                return 1;
+            }
+        };
+        let refs = store.read_refs(&workflow.name, item.unwrap_or(".run"));
+        match refs.get(stage).and_then(|key| store.read_entry(key)) {
+            Some(previous) => {
+                println!("changed since the cached entry {}:", previous.key.short());
+                for change in exec::plan::diff_descriptions(&previous.description, description) {
+                    println!("  {change}");
+                }
+            }
+            None => println!("not cached: {}", step.reason),
+        }
+    }
+    0
+}
+
+fn cmd_show(args: &WorkflowArgs, item: Option<&str>, stage: &str, json: bool) -> i32 {
+    let (workflow, step) = match step_for(args, item, stage) {
+        Ok(found) => found,
+        Err(code) => return code,
+    };
+    let Some(entry) = &step.entry else {
+        eprintln!(
+            "error: stage `{stage}` of item `{}` is not cached ({}); run it first",
+            step.item, step.reason
+        );
+        return 1;
+    };
+    let store = match crate::cache::Store::open(&workflow.cache_dir) {
+        Ok(store) => store,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return 1;
+        }
+    };
+    let mut outputs = serde_json::Map::new();
+    for (name, artifact) in &entry.outputs {
+        match store.materialize(artifact) {
+            Ok(path) => {
+                outputs.insert(name.clone(), path.display().to_string().into());
+            }
+            Err(err) => {
+                eprintln!("error: output `{name}`: {err}");
+                return 1;
+            }
+        }
+    }
+    if json {
+        println!(
+            "{}",
+            serde_json::json!({ "outputs": outputs, "key": entry.key })
+        );
+    } else {
+        for (name, path) in &outputs {
+            println!("{name}\t{}", path.as_str().unwrap_or(""));
+        }
+    }
+    0
+}
+
+fn cmd_stages(json: bool, markdown: bool) -> i32 {
+    let registry = crate::stages::registry();
+    if json {
+        let kinds: Vec<serde_json::Value> = registry.kinds().map(kind_json).collect();
+        println!(
+            "{}",
+            serde_json::to_string_pretty(&kinds).unwrap_or_default()
+        );
+        return 0;
+    }
+    let mut out = std::io::stdout().lock();
+    for kind in registry.kinds() {
+        let value = kind_json(kind);
+        if markdown {
+            let _ = writeln!(out, "### `{}`\n\n{}\n", kind.kind(), kind.doc());
+            let _ = writeln!(
+                out,
+                "- scope: {}; service: {}",
+                value["scope"].as_str().unwrap_or(""),
+                kind.service_role().unwrap_or("none")
+            );
+            let _ = writeln!(out, "- inputs: {}", ports_text(&value["inputs"]));
+            let _ = writeln!(out, "- outputs: {}\n", ports_text(&value["outputs"]));
+            let _ = writeln!(out, "| param | type | default | doc |\n|---|---|---|---|");
+            for p in kind.param_docs() {
+                let _ = writeln!(
+                    out,
+                    "| `{}` | `{}` | `{}` | {} |",
+                    p.name, p.ty, p.default, p.doc
+                );
+            }
+            let _ = writeln!(out);
+        } else {
+            let _ = writeln!(
+                out,
+                "{} (v{}, per {}{})",
+                kind.kind(),
+                kind.version(),
+                value["scope"].as_str().unwrap_or(""),
+                kind.service_role()
+                    .map(|r| format!(", service: {r}"))
+                    .unwrap_or_default()
+            );
+            let _ = writeln!(out, "  {}", kind.doc());
+            let _ = writeln!(out, "  inputs:  {}", ports_text(&value["inputs"]));
+            let _ = writeln!(out, "  outputs: {}", ports_text(&value["outputs"]));
+            for p in kind.param_docs() {
+                let _ = writeln!(
+                    out,
+                    "  param {} : {} = {}\n      {}",
+                    p.name, p.ty, p.default, p.doc
+                );
+            }
+            let _ = writeln!(out);
+        }
+    }
+    0
+}
+
+fn ports_text(ports: &serde_json::Value) -> String {
+    match ports {
+        serde_json::Value::Array(ports) if !ports.is_empty() => ports
+            .iter()
+            .map(|p| {
+                format!(
+                    "`{}` ({}{})",
+                    p["name"].as_str().unwrap_or(""),
+                    p["type"].as_str().unwrap_or(""),
+                    if p["optional"].as_bool() == Some(true) {
+                        ", optional"
+                    } else {
+                        ""
+                    }
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", "),
+        serde_json::Value::String(s) => s.clone(),
+        _ => "(none)".into(),
+    }
+}
+
+fn kind_json(kind: &dyn crate::stage::ErasedStage) -> serde_json::Value {
+    let defaults = kind.parse_params(serde_json::json!({})).ok();
+    let inputs = defaults
+        .as_ref()
+        .map(|p| match kind.inputs(&**p) {
+            Some(ports) => serde_json::to_value(ports).unwrap_or_default(),
+            None => serde_json::Value::String("any".into()),
+        })
+        .unwrap_or_else(|| serde_json::Value::String("any".into()));
+    let outputs = defaults
+        .as_ref()
+        .map(|p| serde_json::to_value(kind.outputs(&**p)).unwrap_or_default())
+        .unwrap_or_else(|| serde_json::Value::String("from params".into()));
+    let outputs = match &outputs {
+        serde_json::Value::Array(a) if a.is_empty() && kind.kind() == "command" => {
+            serde_json::Value::String("from `outputs`".into())
+        }
+        _ => outputs,
+    };
+    serde_json::json!({
+        "kind": kind.kind(),
+        "version": kind.version(),
+        "doc": kind.doc(),
+        "scope": match kind.scope() { crate::stage::Scope::Item => "item", crate::stage::Scope::Run => "run" },
+        "service": kind.service_role(),
+        "inputs": inputs,
+        "outputs": outputs,
+        "params": kind.param_docs(),
+    })
+}
+
+fn cmd_verify(args: &WorkflowArgs) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    let store = match crate::cache::Store::open(&workflow.cache_dir) {
+        Ok(store) => store,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return 1;
+        }
+    };
+    let report = store.verify();
+    for path in &report.corrupt_blobs {
+        println!("corrupt blob: {}", path.display());
+    }
+    for (key, stage, item, reason) in &report.bad_entries {
+        println!(
+            "bad entry {}: stage `{stage}` of item `{item}`: {reason}",
+            &key[..key.len().min(12)]
+        );
+    }
+    println!(
+        "verified {} blobs and {} entries: {}",
+        report.blobs,
+        report.entries,
+        if report.is_clean() {
+            "clean".to_string()
+        } else {
+            format!(
+                "{} corrupt blobs, {} bad entries (the next run recomputes them)",
+                report.corrupt_blobs.len(),
+                report.bad_entries.len()
+            )
+        }
+    );
+    if report.is_clean() { 0 } else { 1 }
+}
+
+fn cmd_gc(args: &WorkflowArgs, max_size: Option<&str>) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    let cap = match max_size.map(crate::cache::parse_size).transpose() {
+        Ok(cap) => cap,
+        Err(err) => {
+            eprintln!("error: `--max-size`: {err}");
+            return EXIT_INVALID;
+        }
+    };
+    let store = match crate::cache::Store::open(&workflow.cache_dir) {
+        Ok(store) => store,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return 1;
+        }
+    };
+    let report = store.gc(cap);
+    println!(
+        "removed {} entries and {} blobs ({} bytes); {} bytes kept",
+        report.entries_removed, report.blobs_removed, report.bytes_freed, report.bytes_kept
+    );
+    if report.over_cap_by > 0 {
+        println!(
+            "still {} bytes over the cap: the rest is needed by the latest runs",
+            report.over_cap_by
+        );
+    }
+    0
 }

@@ -102,6 +102,24 @@ impl Rng {
     }
 }
 
+/// An absolute, lexically normalised path (`a/b/../c` -> `a/c`), without
+/// touching the filesystem, so paths in messages and stores read cleanly.
+pub fn absolute(path: &std::path::Path) -> std::path::PathBuf {
+    use std::path::Component;
+    let path = std::path::absolute(path).unwrap_or_else(|_| path.to_path_buf());
+    let mut out = std::path::PathBuf::new();
+    for component in path.components() {
+        match component {
+            Component::ParentDir => {
+                out.pop();
+            }
+            Component::CurDir => {}
+            other => out.push(other),
+        }
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

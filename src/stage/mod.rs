@@ -26,7 +26,9 @@ use std::path::PathBuf;
 use serde::Serialize;
 
 /// What an artefact is, so wiring errors are caught before anything runs.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize)]
+#[derive(
+    Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, serde::Deserialize,
+)]
 #[serde(rename_all = "kebab-case")]
 pub enum ArtifactType {
     /// A compact binary mesh (see `geometry`).

@@ -51,16 +51,18 @@ pub enum Origin {
 }
 
 impl Origin {
-    /// The directory relative paths written here are resolved against.
+    /// The directory relative paths written here are resolved against, made
+    /// absolute so paths stay valid for programs run in other folders.
     pub fn base_dir(&self) -> PathBuf {
-        match self {
+        let dir = match self {
             Origin::File { file, .. } => file
                 .path
                 .parent()
                 .map(Path::to_path_buf)
                 .unwrap_or_else(|| PathBuf::from(".")),
             Origin::Arg(_) | Origin::Builtin => PathBuf::from("."),
-        }
+        };
+        crate::util::absolute(&dir)
     }
 
     /// `file:line:col`, or a description of a non-file origin.
