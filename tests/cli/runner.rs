@@ -491,3 +491,43 @@ fn bad_manifest_lines_fail_alone() {
     );
     assert!(errors.contains("items.jsonl:3"), "{errors}");
 }
+
+#[test]
+fn ctrl_c_stops_cleanly_and_the_rerun_completes() {
+    let project = Project::new();
+    project.manifest("items.jsonl", 6);
+    project.file(
+        "wf.toml",
+        &format!(
+            "{HEADER}\n[stage.a]\nkind = \"command\"\nparams = {{ argv = [\"sh\", \"-c\", \"sleep 0.3; echo {{item.id}} > {{output.r}}\"], outputs = [\"r\"] }}\n"
+        ),
+    );
+    let child = project
+        .command(&["run", "wf.toml", "--json", "-j", "2"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(150));
+    let status = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(status.success());
+    let output = child.wait_with_output().unwrap();
+    assert_eq!(
+        output.status.code(),
+        Some(130),
+        "{}",
+        String::from_utf8_lossy(&output.stderr)
+    );
+    let stdout = String::from_utf8_lossy(&output.stdout);
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(summary["ran"], 0, "the interrupted stages left no entries");
+    assert!(
+        tree(&project.path("cache/tmp")).is_empty(),
+        "no staging left behind"
+    );
+    let rerun = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(rerun.counts(), (6, 0, 0, 0));
+}
