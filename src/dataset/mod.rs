@@ -6,7 +6,11 @@
 //! reported with its file and line while the good items run; a dataset that
 //! cannot be read at all is a [`DatasetError`].
 
+mod builtin;
+mod glb_folder;
 mod manifest;
+mod sweethome3d;
+mod threedfuture;
 
 use std::collections::BTreeSet;
 use std::path::PathBuf;
@@ -115,9 +119,20 @@ const COMMON_KEYS: &[&str] = &[
     "allow_outside_root",
 ];
 
+/// The dataset kinds, for messages.
+pub const KINDS: &[&str] = &[
+    "3dfuture",
+    "3dcompat",
+    "objaverse",
+    "sweethome3d",
+    "manifest",
+    "builtin",
+];
+
 /// Opens the dataset described by a `[dataset]` table (paths already resolved)
-/// and returns its filtered items.
-pub fn load(table: &serde_json::Value) -> Result<Items, DatasetError> {
+/// and returns its filtered items. `cache` is where adapters that generate or
+/// extract meshes (`builtin`, `sweethome3d`) put them.
+pub fn load(table: &serde_json::Value, cache: &std::path::Path) -> Result<Items, DatasetError> {
     let serde_json::Value::Object(table) = table else {
         return Err(DatasetError::Config(
             "the workflow has no `[dataset]` table; expected e.g. `[dataset] kind = \"manifest\", path = \"items.jsonl\"`".into(),
@@ -147,9 +162,30 @@ pub fn load(table: &serde_json::Value) -> Result<Items, DatasetError> {
     let own = serde_json::Value::Object(own);
     let adapter: Box<dyn Dataset> = match kind {
         "manifest" => Box::new(manifest::Manifest::from_config(own, allow_outside_root)?),
+        "builtin" => Box::new(builtin::Builtin::from_config(own, cache)?),
+        "sweethome3d" => Box::new(sweethome3d::SweetHome3d::from_config(
+            own,
+            cache,
+            allow_outside_root,
+        )?),
+        "3dfuture" => Box::new(threedfuture::ThreeDFuture::from_config(
+            own,
+            allow_outside_root,
+        )?),
+        "3dcompat" => Box::new(glb_folder::GlbFolder::from_config(
+            glb_folder::Flavour::ThreeDCompat,
+            own,
+            allow_outside_root,
+        )?),
+        "objaverse" => Box::new(glb_folder::GlbFolder::from_config(
+            glb_folder::Flavour::Objaverse,
+            own,
+            allow_outside_root,
+        )?),
         other => {
             return Err(DatasetError::Config(format!(
-                "unknown dataset kind `{other}`; expected one of: manifest"
+                "unknown dataset kind `{other}`; expected one of: {}",
+                KINDS.join(", ")
             )));
         }
     };
@@ -171,6 +207,57 @@ pub fn load(table: &serde_json::Value) -> Result<Items, DatasetError> {
     }
     items.items = filters.apply(unique);
     Ok(items)
+}
+
+/// Fills `{field}` placeholders of a prompt template from item fields; unknown
+/// fields become empty, and the doubled spaces and dangling commas that leaves
+/// are tidied away.
+pub fn render_template(
+    template: &str,
+    fields: &serde_json::Map<String, serde_json::Value>,
+) -> String {
+    let mut out = String::new();
+    let mut rest = template;
+    while let Some(start) = rest.find('{') {
+        out.push_str(&rest[..start]);
+        match rest[start..].find('}') {
+            Some(end) => {
+                let name = &rest[start + 1..start + end];
+                match fields.get(name) {
+                    Some(serde_json::Value::String(s)) => out.push_str(s),
+                    Some(serde_json::Value::Null) | None => {}
+                    Some(other) => out.push_str(&other.to_string()),
+                }
+                rest = &rest[start + end + 1..];
+            }
+            None => {
+                out.push_str(&rest[start..]);
+                rest = "";
+            }
+        }
+    }
+    out.push_str(rest);
+    let words: Vec<&str> = out.split_whitespace().collect();
+    let mut tidy = words.join(" ");
+    while tidy.contains(" ,") || tidy.contains(",,") {
+        tidy = tidy.replace(" ,", ",").replace(",,", ",");
+    }
+    tidy.trim_matches(|c: char| c == ',' || c.is_whitespace())
+        .to_string()
+}
+
+/// A file-name-safe id from free text: lower case, runs of other characters
+/// turned into single `-`.
+pub fn slug(text: &str) -> String {
+    let mut out = String::new();
+    for c in text.chars() {
+        if c.is_ascii_alphanumeric() || c == '_' {
+            out.push(c.to_ascii_lowercase());
+        } else if !out.ends_with('-') {
+            out.push('-');
+        }
+    }
+    out.trim_matches('-').to_string()
 }
 
 /// Checks that an id is safe as a file name on every platform we write to.
@@ -213,6 +300,23 @@ mod tests {
             root: PathBuf::new(),
             allow_outside_root: false,
         }
+    }
+
+    #[test]
+    fn templates_and_slugs() {
+        let mut fields = serde_json::Map::new();
+        fields.insert("style".into(), "Modern".into());
+        fields.insert("category".into(), "Armchair".into());
+        fields.insert("material".into(), "".into());
+        assert_eq!(
+            render_template("a {style} {category}, {material}", &fields),
+            "a Modern Armchair"
+        );
+        assert_eq!(
+            render_template("a {nope} {category}", &fields),
+            "a Armchair"
+        );
+        assert_eq!(slug("Blend Swap CC-0#armchair"), "blend-swap-cc-0-armchair");
     }
 
     #[test]

@@ -113,7 +113,7 @@ impl<'w> Session<'w> {
         let store = Store::open(&workflow.cache_dir)?;
         let needs_items = workflow.stages.iter().any(|s| s.scope == Scope::Item);
         let (mut items, problems) = if needs_items {
-            let loaded = dataset::load(&workflow.dataset)?;
+            let loaded = dataset::load(&workflow.dataset, &workflow.cache_dir)?;
             (loaded.items, loaded.problems)
         } else {
             (Vec::new(), Vec::new())
