@@ -331,15 +331,25 @@ impl Store {
     }
 
     /// The entry for a key if it is a usable hit: present and every blob intact.
-    /// A hit refreshes the entry's mtime, which `gc` uses as last use.
+    /// A hit refreshes the entry's mtime, which `gc` uses as last use (at most
+    /// hourly, so fully cached runs do not write to every entry).
     pub fn lookup(&self, key: &ActionKey) -> Option<Entry> {
-        let entry = self.read_entry(key)?;
+        let path = self.entry_path(key);
+        let mut file = File::open(&path).ok()?;
+        let modified = file.metadata().and_then(|m| m.modified()).ok();
+        let mut bytes = Vec::new();
+        file.read_to_end(&mut bytes).ok()?;
+        let entry: Entry = serde_json::from_slice(&bytes).ok()?;
         let ok = entry.outputs.values().all(|a| self.artifact_ok(a));
         if !ok {
             return None;
         }
-        if let Ok(file) = File::options().append(true).open(self.entry_path(key)) {
-            let _ = file.set_modified(std::time::SystemTime::now());
+        let now = std::time::SystemTime::now();
+        let stale = modified
+            .and_then(|m| now.duration_since(m).ok())
+            .is_none_or(|age| age > std::time::Duration::from_secs(3600));
+        if stale && let Ok(file) = File::options().append(true).open(&path) {
+            let _ = file.set_modified(now);
         }
         Some(entry)
     }
@@ -391,6 +401,9 @@ impl Store {
     ) -> Result<()> {
         let path = self.refs_path(workflow, item);
         let bytes = serde_json::to_vec_pretty(keys).expect("refs serialise");
+        if fs::read(&path).is_ok_and(|old| old == bytes) {
+            return Ok(());
+        }
         write_atomic(&path, &bytes)
     }
 

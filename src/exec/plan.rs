@@ -5,6 +5,7 @@
 use std::collections::BTreeMap;
 use std::sync::Arc;
 
+use rayon::prelude::*;
 use serde::Serialize;
 
 use super::{Outcome, Session};
@@ -38,9 +39,7 @@ impl Session<'_> {
             Scope::Run
         };
         let item_id = item.map_or("-", |i| i.id.as_str()).to_string();
-        let refs = self
-            .store
-            .read_refs(&workflow.name, item.map_or(".run", |i| i.id.as_str()));
+        let mut refs = None;
         let mut outcomes = shared.to_vec();
         let mut steps = Vec::new();
         for (index, stage) in workflow.stages.iter().enumerate() {
@@ -87,6 +86,12 @@ impl Session<'_> {
                                 };
                             }
                             None => {
+                                let refs = refs.get_or_insert_with(|| {
+                                    self.store.read_refs(
+                                        &workflow.name,
+                                        item.map_or(".run", |i| i.id.as_str()),
+                                    )
+                                });
                                 step.reason = self.why(&description, refs.get(&stage.name), &key);
                                 // Downstream keys are unknown until this runs.
                                 outcomes[index] = Outcome::Skipped(stage.name.clone());
@@ -125,9 +130,12 @@ impl Session<'_> {
     pub fn plan(&self) -> Vec<Step> {
         let empty = vec![Outcome::Inactive; self.workflow.stages.len()];
         let (mut steps, shared) = self.plan_item(None, &empty);
-        for item in &self.items {
-            steps.extend(self.plan_item(Some(item), &shared).0);
-        }
+        let per_item: Vec<Vec<Step>> = self
+            .items
+            .par_iter()
+            .map(|item| self.plan_item(Some(item), &shared).0)
+            .collect();
+        steps.extend(per_item.into_iter().flatten());
         steps
     }
 
