@@ -11,5 +11,6 @@
 //! no per-element graph), and each op can be checked against finite
 //! differences on its own.
 
+pub mod graph;
 pub mod image;
 pub mod ops;

@@ -1,1 +1,3 @@
 //! Renderers: the exemplar render, the differentiable scene renderer, relighting.
+
+pub mod exemplar;
