@@ -11,6 +11,11 @@
 //! no per-element graph), and each op can be checked against finite
 //! differences on its own.
 
+pub mod commands;
+pub mod embedded;
+pub mod fit;
 pub mod graph;
 pub mod image;
+pub mod library;
 pub mod ops;
+pub mod png;

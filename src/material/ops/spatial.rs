@@ -164,7 +164,8 @@ fn dot(a: &Image, b: &Image) -> f64 {
     })[0]
 }
 
-fn downsample(x: &Image) -> Image {
+/// 2x2 box average (the side must be even).
+pub(crate) fn downsample(x: &Image) -> Image {
     let (m, c) = (x.n / 2, x.c);
     Image::from_rows(m, c, |j, row| {
         for i in 0..m {
@@ -176,7 +177,8 @@ fn downsample(x: &Image) -> Image {
     })
 }
 
-fn downsample_adjoint(g: &Image) -> Image {
+/// Transpose of [`downsample`].
+pub(crate) fn downsample_adjoint(g: &Image) -> Image {
     let (n, c) = (g.n * 2, g.c);
     Image::from_rows(n, c, |j, row| {
         for i in 0..n {
