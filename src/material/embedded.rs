@@ -3,85 +3,328 @@
 
 /// `(path under materials/, file text)` for every library material.
 pub static FILES: &[(&str, &str)] = &[
-    ("asphalt/asphalt_road_marking.toml", include_str!("../../materials/asphalt/asphalt_road_marking.toml")),
-    ("asphalt/road_asphalt.toml", include_str!("../../materials/asphalt/road_asphalt.toml")),
-    ("asphalt/wet_asphalt.toml", include_str!("../../materials/asphalt/wet_asphalt.toml")),
-    ("asphalt/worn_asphalt.toml", include_str!("../../materials/asphalt/worn_asphalt.toml")),
-    ("bricks/dark_clinker_bricks.toml", include_str!("../../materials/bricks/dark_clinker_bricks.toml")),
-    ("bricks/red_bricks.toml", include_str!("../../materials/bricks/red_bricks.toml")),
-    ("bricks/white_painted_bricks.toml", include_str!("../../materials/bricks/white_painted_bricks.toml")),
-    ("bricks/yellow_stock_bricks.toml", include_str!("../../materials/bricks/yellow_stock_bricks.toml")),
-    ("ceramic/celadon_crackle.toml", include_str!("../../materials/ceramic/celadon_crackle.toml")),
-    ("ceramic/cobalt_glaze.toml", include_str!("../../materials/ceramic/cobalt_glaze.toml")),
-    ("ceramic/speckled_stoneware.toml", include_str!("../../materials/ceramic/speckled_stoneware.toml")),
-    ("ceramic/white_glaze.toml", include_str!("../../materials/ceramic/white_glaze.toml")),
-    ("concrete/exposed_aggregate.toml", include_str!("../../materials/concrete/exposed_aggregate.toml")),
-    ("concrete/formwork_concrete.toml", include_str!("../../materials/concrete/formwork_concrete.toml")),
-    ("concrete/smooth_concrete.toml", include_str!("../../materials/concrete/smooth_concrete.toml")),
-    ("fabric/cotton_canvas.toml", include_str!("../../materials/fabric/cotton_canvas.toml")),
-    ("fabric/denim.toml", include_str!("../../materials/fabric/denim.toml")),
-    ("fabric/linen.toml", include_str!("../../materials/fabric/linen.toml")),
-    ("fabric/tartan_wool.toml", include_str!("../../materials/fabric/tartan_wool.toml")),
-    ("ground/beach_sand.toml", include_str!("../../materials/ground/beach_sand.toml")),
-    ("ground/brown_soil.toml", include_str!("../../materials/ground/brown_soil.toml")),
-    ("ground/cracked_dry_earth.toml", include_str!("../../materials/ground/cracked_dry_earth.toml")),
-    ("ground/gravel.toml", include_str!("../../materials/ground/gravel.toml")),
-    ("ground/wet_mud.toml", include_str!("../../materials/ground/wet_mud.toml")),
-    ("leather/black_leather.toml", include_str!("../../materials/leather/black_leather.toml")),
-    ("leather/brown_leather.toml", include_str!("../../materials/leather/brown_leather.toml")),
-    ("leather/tan_leather.toml", include_str!("../../materials/leather/tan_leather.toml")),
-    ("marble/carrara.toml", include_str!("../../materials/marble/carrara.toml")),
-    ("marble/nero_marquina.toml", include_str!("../../materials/marble/nero_marquina.toml")),
-    ("marble/rosso_levanto.toml", include_str!("../../materials/marble/rosso_levanto.toml")),
-    ("marble/verde_guatemala.toml", include_str!("../../materials/marble/verde_guatemala.toml")),
-    ("metal/brushed_aluminium.toml", include_str!("../../materials/metal/brushed_aluminium.toml")),
-    ("metal/brushed_steel.toml", include_str!("../../materials/metal/brushed_steel.toml")),
-    ("metal/corroded_steel.toml", include_str!("../../materials/metal/corroded_steel.toml")),
-    ("metal/gold.toml", include_str!("../../materials/metal/gold.toml")),
-    ("metal/hammered_copper.toml", include_str!("../../materials/metal/hammered_copper.toml")),
-    ("metal/polished_copper.toml", include_str!("../../materials/metal/polished_copper.toml")),
-    ("metal/rusted_iron.toml", include_str!("../../materials/metal/rusted_iron.toml")),
-    ("organic/autumn_leaves.toml", include_str!("../../materials/organic/autumn_leaves.toml")),
-    ("organic/cork.toml", include_str!("../../materials/organic/cork.toml")),
-    ("organic/green_moss.toml", include_str!("../../materials/organic/green_moss.toml")),
-    ("organic/tree_bark.toml", include_str!("../../materials/organic/tree_bark.toml")),
-    ("paper/corrugated_cardboard.toml", include_str!("../../materials/paper/corrugated_cardboard.toml")),
-    ("paper/crumpled_paper.toml", include_str!("../../materials/paper/crumpled_paper.toml")),
-    ("paper/kraft_paper.toml", include_str!("../../materials/paper/kraft_paper.toml")),
-    ("paper/white_paper.toml", include_str!("../../materials/paper/white_paper.toml")),
-    ("parquet/oak_basketweave.toml", include_str!("../../materials/parquet/oak_basketweave.toml")),
-    ("parquet/oak_plank_floor.toml", include_str!("../../materials/parquet/oak_plank_floor.toml")),
-    ("parquet/teak_checker_parquet.toml", include_str!("../../materials/parquet/teak_checker_parquet.toml")),
-    ("parquet/walnut_strip_parquet.toml", include_str!("../../materials/parquet/walnut_strip_parquet.toml")),
-    ("paving/concrete_paving_slabs.toml", include_str!("../../materials/paving/concrete_paving_slabs.toml")),
-    ("paving/flagstone_path.toml", include_str!("../../materials/paving/flagstone_path.toml")),
-    ("paving/granite_cobblestones.toml", include_str!("../../materials/paving/granite_cobblestones.toml")),
-    ("paving/red_brick_pavers.toml", include_str!("../../materials/paving/red_brick_pavers.toml")),
-    ("plaster/rough_render.toml", include_str!("../../materials/plaster/rough_render.toml")),
-    ("plaster/stucco.toml", include_str!("../../materials/plaster/stucco.toml")),
-    ("plaster/venetian_plaster.toml", include_str!("../../materials/plaster/venetian_plaster.toml")),
-    ("plaster/white_plaster.toml", include_str!("../../materials/plaster/white_plaster.toml")),
-    ("plastic/blue_rubber.toml", include_str!("../../materials/plastic/blue_rubber.toml")),
-    ("plastic/glossy_red_plastic.toml", include_str!("../../materials/plastic/glossy_red_plastic.toml")),
-    ("plastic/textured_black_plastic.toml", include_str!("../../materials/plastic/textured_black_plastic.toml")),
-    ("plastic/white_abs.toml", include_str!("../../materials/plastic/white_abs.toml")),
-    ("stone/grey_granite.toml", include_str!("../../materials/stone/grey_granite.toml")),
-    ("stone/red_granite.toml", include_str!("../../materials/stone/red_granite.toml")),
-    ("stone/sandstone.toml", include_str!("../../materials/stone/sandstone.toml")),
-    ("stone/slate.toml", include_str!("../../materials/stone/slate.toml")),
-    ("stone/travertine.toml", include_str!("../../materials/stone/travertine.toml")),
-    ("terracotta/clay_roof_tiles.toml", include_str!("../../materials/terracotta/clay_roof_tiles.toml")),
-    ("terracotta/saltillo_tiles.toml", include_str!("../../materials/terracotta/saltillo_tiles.toml")),
-    ("terracotta/terracotta_floor_tiles.toml", include_str!("../../materials/terracotta/terracotta_floor_tiles.toml")),
-    ("terracotta/terracotta_pot.toml", include_str!("../../materials/terracotta/terracotta_pot.toml")),
-    ("tiles/blue_mosaic.toml", include_str!("../../materials/tiles/blue_mosaic.toml")),
-    ("tiles/checker_floor.toml", include_str!("../../materials/tiles/checker_floor.toml")),
-    ("tiles/green_zellige.toml", include_str!("../../materials/tiles/green_zellige.toml")),
-    ("tiles/subway_tiles.toml", include_str!("../../materials/tiles/subway_tiles.toml")),
-    ("tiles/white_square_tiles.toml", include_str!("../../materials/tiles/white_square_tiles.toml")),
-    ("wood/cherry.toml", include_str!("../../materials/wood/cherry.toml")),
-    ("wood/oak.toml", include_str!("../../materials/wood/oak.toml")),
-    ("wood/painted_wood.toml", include_str!("../../materials/wood/painted_wood.toml")),
-    ("wood/pine.toml", include_str!("../../materials/wood/pine.toml")),
-    ("wood/walnut.toml", include_str!("../../materials/wood/walnut.toml")),
+    (
+        "asphalt/asphalt_road_marking.toml",
+        include_str!("../../materials/asphalt/asphalt_road_marking.toml"),
+    ),
+    (
+        "asphalt/road_asphalt.toml",
+        include_str!("../../materials/asphalt/road_asphalt.toml"),
+    ),
+    (
+        "asphalt/wet_asphalt.toml",
+        include_str!("../../materials/asphalt/wet_asphalt.toml"),
+    ),
+    (
+        "asphalt/worn_asphalt.toml",
+        include_str!("../../materials/asphalt/worn_asphalt.toml"),
+    ),
+    (
+        "bricks/dark_clinker_bricks.toml",
+        include_str!("../../materials/bricks/dark_clinker_bricks.toml"),
+    ),
+    (
+        "bricks/red_bricks.toml",
+        include_str!("../../materials/bricks/red_bricks.toml"),
+    ),
+    (
+        "bricks/white_painted_bricks.toml",
+        include_str!("../../materials/bricks/white_painted_bricks.toml"),
+    ),
+    (
+        "bricks/yellow_stock_bricks.toml",
+        include_str!("../../materials/bricks/yellow_stock_bricks.toml"),
+    ),
+    (
+        "ceramic/celadon_crackle.toml",
+        include_str!("../../materials/ceramic/celadon_crackle.toml"),
+    ),
+    (
+        "ceramic/cobalt_glaze.toml",
+        include_str!("../../materials/ceramic/cobalt_glaze.toml"),
+    ),
+    (
+        "ceramic/speckled_stoneware.toml",
+        include_str!("../../materials/ceramic/speckled_stoneware.toml"),
+    ),
+    (
+        "ceramic/white_glaze.toml",
+        include_str!("../../materials/ceramic/white_glaze.toml"),
+    ),
+    (
+        "concrete/exposed_aggregate.toml",
+        include_str!("../../materials/concrete/exposed_aggregate.toml"),
+    ),
+    (
+        "concrete/formwork_concrete.toml",
+        include_str!("../../materials/concrete/formwork_concrete.toml"),
+    ),
+    (
+        "concrete/smooth_concrete.toml",
+        include_str!("../../materials/concrete/smooth_concrete.toml"),
+    ),
+    (
+        "fabric/cotton_canvas.toml",
+        include_str!("../../materials/fabric/cotton_canvas.toml"),
+    ),
+    (
+        "fabric/denim.toml",
+        include_str!("../../materials/fabric/denim.toml"),
+    ),
+    (
+        "fabric/linen.toml",
+        include_str!("../../materials/fabric/linen.toml"),
+    ),
+    (
+        "fabric/tartan_wool.toml",
+        include_str!("../../materials/fabric/tartan_wool.toml"),
+    ),
+    (
+        "ground/beach_sand.toml",
+        include_str!("../../materials/ground/beach_sand.toml"),
+    ),
+    (
+        "ground/brown_soil.toml",
+        include_str!("../../materials/ground/brown_soil.toml"),
+    ),
+    (
+        "ground/cracked_dry_earth.toml",
+        include_str!("../../materials/ground/cracked_dry_earth.toml"),
+    ),
+    (
+        "ground/gravel.toml",
+        include_str!("../../materials/ground/gravel.toml"),
+    ),
+    (
+        "ground/wet_mud.toml",
+        include_str!("../../materials/ground/wet_mud.toml"),
+    ),
+    (
+        "leather/black_leather.toml",
+        include_str!("../../materials/leather/black_leather.toml"),
+    ),
+    (
+        "leather/brown_leather.toml",
+        include_str!("../../materials/leather/brown_leather.toml"),
+    ),
+    (
+        "leather/tan_leather.toml",
+        include_str!("../../materials/leather/tan_leather.toml"),
+    ),
+    (
+        "marble/carrara.toml",
+        include_str!("../../materials/marble/carrara.toml"),
+    ),
+    (
+        "marble/nero_marquina.toml",
+        include_str!("../../materials/marble/nero_marquina.toml"),
+    ),
+    (
+        "marble/rosso_levanto.toml",
+        include_str!("../../materials/marble/rosso_levanto.toml"),
+    ),
+    (
+        "marble/verde_guatemala.toml",
+        include_str!("../../materials/marble/verde_guatemala.toml"),
+    ),
+    (
+        "metal/brushed_aluminium.toml",
+        include_str!("../../materials/metal/brushed_aluminium.toml"),
+    ),
+    (
+        "metal/brushed_steel.toml",
+        include_str!("../../materials/metal/brushed_steel.toml"),
+    ),
+    (
+        "metal/corroded_steel.toml",
+        include_str!("../../materials/metal/corroded_steel.toml"),
+    ),
+    (
+        "metal/gold.toml",
+        include_str!("../../materials/metal/gold.toml"),
+    ),
+    (
+        "metal/hammered_copper.toml",
+        include_str!("../../materials/metal/hammered_copper.toml"),
+    ),
+    (
+        "metal/polished_copper.toml",
+        include_str!("../../materials/metal/polished_copper.toml"),
+    ),
+    (
+        "metal/rusted_iron.toml",
+        include_str!("../../materials/metal/rusted_iron.toml"),
+    ),
+    (
+        "organic/autumn_leaves.toml",
+        include_str!("../../materials/organic/autumn_leaves.toml"),
+    ),
+    (
+        "organic/cork.toml",
+        include_str!("../../materials/organic/cork.toml"),
+    ),
+    (
+        "organic/green_moss.toml",
+        include_str!("../../materials/organic/green_moss.toml"),
+    ),
+    (
+        "organic/tree_bark.toml",
+        include_str!("../../materials/organic/tree_bark.toml"),
+    ),
+    (
+        "paper/corrugated_cardboard.toml",
+        include_str!("../../materials/paper/corrugated_cardboard.toml"),
+    ),
+    (
+        "paper/crumpled_paper.toml",
+        include_str!("../../materials/paper/crumpled_paper.toml"),
+    ),
+    (
+        "paper/kraft_paper.toml",
+        include_str!("../../materials/paper/kraft_paper.toml"),
+    ),
+    (
+        "paper/white_paper.toml",
+        include_str!("../../materials/paper/white_paper.toml"),
+    ),
+    (
+        "parquet/oak_basketweave.toml",
+        include_str!("../../materials/parquet/oak_basketweave.toml"),
+    ),
+    (
+        "parquet/oak_plank_floor.toml",
+        include_str!("../../materials/parquet/oak_plank_floor.toml"),
+    ),
+    (
+        "parquet/teak_checker_parquet.toml",
+        include_str!("../../materials/parquet/teak_checker_parquet.toml"),
+    ),
+    (
+        "parquet/walnut_strip_parquet.toml",
+        include_str!("../../materials/parquet/walnut_strip_parquet.toml"),
+    ),
+    (
+        "paving/concrete_paving_slabs.toml",
+        include_str!("../../materials/paving/concrete_paving_slabs.toml"),
+    ),
+    (
+        "paving/flagstone_path.toml",
+        include_str!("../../materials/paving/flagstone_path.toml"),
+    ),
+    (
+        "paving/granite_cobblestones.toml",
+        include_str!("../../materials/paving/granite_cobblestones.toml"),
+    ),
+    (
+        "paving/red_brick_pavers.toml",
+        include_str!("../../materials/paving/red_brick_pavers.toml"),
+    ),
+    (
+        "plaster/rough_render.toml",
+        include_str!("../../materials/plaster/rough_render.toml"),
+    ),
+    (
+        "plaster/stucco.toml",
+        include_str!("../../materials/plaster/stucco.toml"),
+    ),
+    (
+        "plaster/venetian_plaster.toml",
+        include_str!("../../materials/plaster/venetian_plaster.toml"),
+    ),
+    (
+        "plaster/white_plaster.toml",
+        include_str!("../../materials/plaster/white_plaster.toml"),
+    ),
+    (
+        "plastic/blue_rubber.toml",
+        include_str!("../../materials/plastic/blue_rubber.toml"),
+    ),
+    (
+        "plastic/glossy_red_plastic.toml",
+        include_str!("../../materials/plastic/glossy_red_plastic.toml"),
+    ),
+    (
+        "plastic/textured_black_plastic.toml",
+        include_str!("../../materials/plastic/textured_black_plastic.toml"),
+    ),
+    (
+        "plastic/white_abs.toml",
+        include_str!("../../materials/plastic/white_abs.toml"),
+    ),
+    (
+        "stone/grey_granite.toml",
+        include_str!("../../materials/stone/grey_granite.toml"),
+    ),
+    (
+        "stone/red_granite.toml",
+        include_str!("../../materials/stone/red_granite.toml"),
+    ),
+    (
+        "stone/sandstone.toml",
+        include_str!("../../materials/stone/sandstone.toml"),
+    ),
+    (
+        "stone/slate.toml",
+        include_str!("../../materials/stone/slate.toml"),
+    ),
+    (
+        "stone/travertine.toml",
+        include_str!("../../materials/stone/travertine.toml"),
+    ),
+    (
+        "terracotta/clay_roof_tiles.toml",
+        include_str!("../../materials/terracotta/clay_roof_tiles.toml"),
+    ),
+    (
+        "terracotta/saltillo_tiles.toml",
+        include_str!("../../materials/terracotta/saltillo_tiles.toml"),
+    ),
+    (
+        "terracotta/terracotta_floor_tiles.toml",
+        include_str!("../../materials/terracotta/terracotta_floor_tiles.toml"),
+    ),
+    (
+        "terracotta/terracotta_pot.toml",
+        include_str!("../../materials/terracotta/terracotta_pot.toml"),
+    ),
+    (
+        "tiles/blue_mosaic.toml",
+        include_str!("../../materials/tiles/blue_mosaic.toml"),
+    ),
+    (
+        "tiles/checker_floor.toml",
+        include_str!("../../materials/tiles/checker_floor.toml"),
+    ),
+    (
+        "tiles/green_zellige.toml",
+        include_str!("../../materials/tiles/green_zellige.toml"),
+    ),
+    (
+        "tiles/subway_tiles.toml",
+        include_str!("../../materials/tiles/subway_tiles.toml"),
+    ),
+    (
+        "tiles/white_square_tiles.toml",
+        include_str!("../../materials/tiles/white_square_tiles.toml"),
+    ),
+    (
+        "wood/cherry.toml",
+        include_str!("../../materials/wood/cherry.toml"),
+    ),
+    (
+        "wood/oak.toml",
+        include_str!("../../materials/wood/oak.toml"),
+    ),
+    (
+        "wood/painted_wood.toml",
+        include_str!("../../materials/wood/painted_wood.toml"),
+    ),
+    (
+        "wood/pine.toml",
+        include_str!("../../materials/wood/pine.toml"),
+    ),
+    (
+        "wood/walnut.toml",
+        include_str!("../../materials/wood/walnut.toml"),
+    ),
 ];

@@ -19,3 +19,5 @@ pub mod image;
 pub mod library;
 pub mod ops;
 pub mod png;
+#[cfg(test)]
+mod tests;

@@ -412,7 +412,7 @@ impl Cells {
 
 pub static WHITE_NOISE: OpSpec = OpSpec {
     name: "white_noise",
-    doc: "an independent random value per cell of a fine grid (resolution independent, unlike per-pixel noise)",
+    doc: "an independent random value per cell of a fine grid, box-filtered over each pixel (so it is resolution independent, unlike per-pixel noise)",
     inputs: &[],
     params: &[int("scale", 1, 2048, 256, "cells per tile"), SEED],
     output: OutKind::Grey,
@@ -420,12 +420,37 @@ pub static WHITE_NOISE: OpSpec = OpSpec {
         let s = p.int("scale").max(1) as usize;
         let mut rng = Rng::new(p.seed("seed", 0));
         let table: Vec<f32> = (0..s * s).map(|_| rng.next_f32()).collect();
+        let taps: Vec<Vec<(usize, f32)>> = (0..n).map(|i| box_taps(i, n, s)).collect();
         Image::from_rows(n, 1, |j, row| {
-            let r = ((coord(j, n) * s as f32) as usize).min(s - 1) * s;
             for (i, o) in row.iter_mut().enumerate() {
-                *o = table[r + ((coord(i, n) * s as f32) as usize).min(s - 1)];
+                let mut acc = 0.0;
+                for &(cy, wy) in &taps[j] {
+                    for &(cx, wx) in &taps[i] {
+                        acc += wy * wx * table[cy * s + cx];
+                    }
+                }
+                *o = acc;
             }
         })
     },
     adjoint: |_, _, _, _, _| vec![],
 };
+
+/// The cells of an `s`-cell grid that pixel `i` of `n` overlaps, with the
+/// fraction of the pixel each covers.
+fn box_taps(i: usize, n: usize, s: usize) -> Vec<(usize, f32)> {
+    let (a, b) = (
+        i as f64 * s as f64 / n as f64,
+        (i + 1) as f64 * s as f64 / n as f64,
+    );
+    let mut taps = Vec::new();
+    let mut k = a.floor();
+    while k < b {
+        let w = (b.min(k + 1.0) - a.max(k)) / (b - a);
+        if w > 0.0 {
+            taps.push(((k as usize).min(s - 1), w as f32));
+        }
+        k += 1.0;
+    }
+    taps
+}
