@@ -18,9 +18,9 @@ pub enum CommandError {
     #[error("no material called `{name}` in the library (and no such file)")]
     UnknownMaterial { name: String },
     #[error(transparent)]
-    Graph(#[from] GraphError),
+    Graph(#[from] Box<GraphError>),
     #[error(transparent)]
-    Library(#[from] LibraryError),
+    Library(#[from] Box<LibraryError>),
     #[error(transparent)]
     Png(#[from] PngError),
     #[error("cannot write output: {0}")]
@@ -69,7 +69,7 @@ pub fn resolve(lib: &Library, file_or_name: &str) -> Result<Graph, CommandError>
     }
     let path = Path::new(file_or_name);
     if path.is_file() {
-        return Ok(Graph::load(path)?);
+        return Graph::load(path).map_err(|e| Box::new(e).into());
     }
     Err(CommandError::UnknownMaterial {
         name: file_or_name.to_string(),

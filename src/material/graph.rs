@@ -51,19 +51,19 @@ pub enum GraphError {
     #[error("`{origin}`: {source}")]
     Toml {
         origin: String,
-        source: toml::de::Error,
+        source: Box<toml::de::Error>,
     },
     #[error("`{origin}`: node `{node}`: {problem}")]
     Node {
         origin: String,
         node: String,
-        problem: Problem,
+        problem: Box<Problem>,
     },
     #[error("`{origin}`: output `{output}`: {problem}")]
     Output {
         origin: String,
         output: &'static str,
-        problem: Problem,
+        problem: Box<Problem>,
     },
     #[error("`{origin}`: nodes {nodes} form a cycle")]
     Cycle { origin: String, nodes: String },
@@ -296,12 +296,12 @@ impl Graph {
     pub fn from_toml_str(text: &str, origin: &str) -> Result<Self, GraphError> {
         let doc: FileDoc = toml::from_str(text).map_err(|source| GraphError::Toml {
             origin: origin.to_string(),
-            source,
+            source: Box::new(source),
         })?;
         let node_err = |node: &str, problem| GraphError::Node {
             origin: origin.to_string(),
             node: node.to_string(),
-            problem,
+            problem: Box::new(problem),
         };
         let mut index = BTreeMap::new();
         for (i, n) in doc.node.iter().enumerate() {
@@ -390,7 +390,7 @@ impl Graph {
             let out_err = |problem| GraphError::Output {
                 origin: origin.to_string(),
                 output: OUTPUT_NAMES[k],
-                problem,
+                problem: Box::new(problem),
             };
             let want = OUTPUT_KINDS[k];
             let expected = match want {

@@ -117,6 +117,7 @@ impl Image {
             (j1 * self.n + i0) * c,
             (j1 * self.n + i1) * c,
         ];
+        #[allow(clippy::needless_range_loop)] // several arrays share the index
         for k in 0..c {
             out[k] = w[0] * self.data[idx[0] + k]
                 + w[1] * self.data[idx[1] + k]

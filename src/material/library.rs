@@ -35,7 +35,7 @@ pub const CATEGORIES: [&str; 19] = [
 #[derive(Debug, thiserror::Error)]
 pub enum LibraryError {
     #[error(transparent)]
-    Graph(#[from] GraphError),
+    Graph(#[from] Box<GraphError>),
     #[error("cannot read material folder `{path}`: {source}")]
     Dir {
         path: PathBuf,
@@ -73,7 +73,11 @@ impl Library {
         };
         for (path, text) in super::embedded::FILES {
             let origin = format!("materials/{path}");
-            lib.push(Graph::from_toml_str(text, &origin)?, origin, false)?;
+            lib.push(
+                Graph::from_toml_str(text, &origin).map_err(Box::new)?,
+                origin,
+                false,
+            )?;
         }
         Ok(lib)
     }
@@ -82,13 +86,17 @@ impl Library {
     /// level of sub-folders deep); a user material with an embedded name
     /// replaces it, and a new category is added to the list.
     pub fn with_user_dir(dir: &Path) -> Result<Self, LibraryError> {
-        let mut lib = Self::embedded()?;
+        Self::with_user_dir_onto(Self::embedded()?, dir)
+    }
+
+    /// `lib` plus the materials of `dir`, as [`Library::with_user_dir`] adds them.
+    pub fn with_user_dir_onto(mut lib: Self, dir: &Path) -> Result<Self, LibraryError> {
         let mut files = Vec::new();
         collect_toml(dir, 1, &mut files)?;
         files.sort();
         let mut seen: Vec<(String, String)> = Vec::new();
         for f in files {
-            let graph = Graph::load(&f)?;
+            let graph = Graph::load(&f).map_err(Box::new)?;
             let origin = f.display().to_string();
             if let Some((_, other)) = seen.iter().find(|(n, _)| *n == graph.meta.name) {
                 return Err(LibraryError::Duplicate {

@@ -114,6 +114,7 @@ impl Sub for Dual {
     }
 }
 
+#[allow(clippy::suspicious_arithmetic_impl)] // the product rule adds
 impl Mul for Dual {
     type Output = Self;
     fn mul(self, o: Self) -> Self {
@@ -258,6 +259,7 @@ pub fn render_exemplar_adjoint(maps: &Maps, light: &ExemplarLight, d_image: &Ima
                         Dual::var(r, 6),
                         Dual::var(m, 7),
                     );
+                    #[allow(clippy::needless_range_loop)] // several arrays share the index
                     for c in 0..3 {
                         let x = rad[c].v;
                         if x <= 0.0 || x >= 1.0 {
@@ -371,7 +373,8 @@ mod tests {
         let h = 1e-3f32;
         let mut worst = 0.0f64;
         for t in 0..n * n {
-            let checks: [(&dyn Fn(&mut Maps) -> &mut f32, f32); 8] = [
+            type Entry<'a> = (&'a dyn Fn(&mut Maps) -> &mut f32, f32);
+            let checks: [Entry<'_>; 8] = [
                 (
                     &|m: &mut Maps| &mut m.basecolor.data[3 * t],
                     g.basecolor.data[3 * t],

@@ -159,6 +159,7 @@ fn pointwise_adjoint(
     let w = x.row_len();
     let mut dx = Image::zeros(x.n, x.c);
     let sums = par_rows_multi(&mut [&mut dx], 5, |j, rows, acc| {
+        #[allow(clippy::needless_range_loop)] // several arrays share the index
         for t in 0..w {
             let gi = d.data[j * w + t];
             let (_, dydx, dp) = f(x.data[j * w + t]);

@@ -398,6 +398,7 @@ pub static DIRECTIONAL_WARP: OpSpec = OpSpec {
         });
         let mut dh = Image::zeros(n, 1);
         let sums = par_rows_multi(&mut [&mut dh], 2, |j, rows, acc| {
+            #[allow(clippy::needless_range_loop)] // several arrays share the index
             for i in 0..n {
                 let (dx, dy) = (dpos.data[2 * (j * n + i)], dpos.data[2 * (j * n + i) + 1]);
                 let hv = h.data[j * n + i];
