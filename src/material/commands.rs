@@ -257,3 +257,14 @@ mod tests {
         }
     }
 }
+
+#[cfg(test)]
+mod bench_tests {
+    /// `TEXPRO_BENCH=1 cargo test --lib bench_materials -- --ignored --nocapture`
+    #[test]
+    #[ignore = "a benchmark, not a test"]
+    fn bench_materials() {
+        let lib = super::Library::embedded().expect("library");
+        super::bench(&lib, &mut std::io::stdout()).expect("bench");
+    }
+}
