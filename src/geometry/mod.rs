@@ -17,9 +17,14 @@ pub mod gltf_mesh;
 pub mod labels;
 pub mod load;
 pub mod mesh;
+pub mod meshfile;
 pub mod obj;
+pub mod render;
 pub mod source;
+pub mod summary;
 pub mod uv;
+pub mod view_set;
+pub mod views;
 
 pub use bvh::{Bvh, Hit, Ray};
 pub use camera::Camera;
