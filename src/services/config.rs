@@ -105,9 +105,8 @@ pub struct ServiceConfig {
     pub transport: Transport,
 }
 
-/// The protocol-specific half of a service table, tagged by `protocol`.
-#[derive(Debug, Clone, PartialEq, Deserialize)]
-#[serde(tag = "protocol", rename_all = "kebab-case")]
+/// The protocol-specific half of a service table, selected by `protocol`.
+#[derive(Debug, Clone, PartialEq)]
 pub enum BackendConfig {
     /// An OpenAI-compatible chat completions endpoint (OpenAI, vLLM, Ollama, LM Studio).
     OpenaiChat(OpenAiChatConfig),
@@ -554,27 +553,42 @@ impl ServiceConfig {
         table: &toml::Table,
         base_dir: &Path,
     ) -> Result<Self, ConfigError> {
+        let json = serde_json::to_value(table).map_err(|e| ConfigError::Invalid {
+            service: name.to_string(),
+            message: format!("cannot read the table: {e}"),
+        })?;
+        Self::from_json(name, &json, base_dir)
+    }
+
+    /// Parses a service table already converted to JSON (as the workflow
+    /// loader stores it, after env expansion and `--service`).
+    pub fn from_json(name: &str, table: &Value, base_dir: &Path) -> Result<Self, ConfigError> {
         let invalid = |message: String| ConfigError::Invalid {
             service: name.to_string(),
             message,
         };
+        let Some(table) = table.as_object() else {
+            return Err(invalid("must be a table with at least `protocol`".into()));
+        };
         let mut rest = table.clone();
-        let mut transport_table = toml::Table::new();
+        let mut transport_table = serde_json::Map::new();
         for field in TRANSPORT_FIELDS {
             if let Some(value) = rest.remove(field) {
                 transport_table.insert(field.to_string(), value);
             }
         }
         let protocol = match rest.get("protocol") {
-            Some(toml::Value::String(p)) => p.clone(),
+            Some(Value::String(p)) => p.clone(),
             Some(_) => return Err(invalid("`protocol` must be a string".into())),
             None => return Err(invalid("missing field `protocol`".into())),
         };
-        let mut backend: BackendConfig = deserialize(rest).map_err(invalid)?;
-        let raw: RawTransport = deserialize(transport_table.clone()).map_err(invalid)?;
+        rest.remove("protocol");
+        let mut backend = BackendConfig::deserialize(&protocol, rest).map_err(invalid)?;
+        let transport_keys: Vec<String> = transport_table.keys().cloned().collect();
+        let raw: RawTransport = deserialize(transport_table).map_err(invalid)?;
         if !backend.is_network()
-            && let Some(field) = transport_table
-                .keys()
+            && let Some(field) = transport_keys
+                .iter()
                 .find(|k| k.as_str() != "max_concurrency")
         {
             return Err(invalid(format!(
@@ -582,23 +596,19 @@ impl ServiceConfig {
             )));
         }
         let transport = Transport::resolve(raw, &backend);
-        let config_name = name.to_string();
-        backend.check(&config_name, base_dir)?;
-        let config = Self {
-            name: config_name,
+        backend.check(name, base_dir)?;
+        transport.check(name)?;
+        Ok(Self {
+            name: name.to_string(),
             backend,
             transport,
-        };
-        config.transport.check(name)?;
-        Ok(config)
+        })
     }
 
     /// The table `--service NAME=PROTOCOL` stands for: the protocol with every
     /// other field at its default.
     pub fn with_protocol(name: &str, protocol: &str, base_dir: &Path) -> Result<Self, ConfigError> {
-        let mut table = toml::Table::new();
-        table.insert("protocol".into(), toml::Value::String(protocol.into()));
-        Self::from_table(name, &table, base_dir)
+        Self::from_json(name, &json!({ "protocol": protocol }), base_dir)
     }
 
     /// The protocol name as written in workflows.
@@ -702,6 +712,38 @@ impl BackendConfig {
             Self::Command(_) => "command",
             Self::Synthetic(_) => "synthetic",
         }
+    }
+
+    /// The protocols, as written in workflows.
+    pub const PROTOCOLS: [&'static str; 7] = [
+        "openai-chat",
+        "mock",
+        "a1111",
+        "comfyui",
+        "http",
+        "command",
+        "synthetic",
+    ];
+
+    /// Reads the fields of `protocol` (the table without `protocol` and the
+    /// transport fields). Variants are read one by one rather than through a
+    /// serde-tagged enum, which would lose the path of a bad field.
+    fn deserialize(protocol: &str, fields: serde_json::Map<String, Value>) -> Result<Self, String> {
+        Ok(match protocol {
+            "openai-chat" => Self::OpenaiChat(deserialize(fields)?),
+            "mock" => Self::Mock(deserialize(fields)?),
+            "a1111" => Self::A1111(deserialize(fields)?),
+            "comfyui" => Self::Comfyui(deserialize(fields)?),
+            "http" => Self::Http(deserialize(fields)?),
+            "command" => Self::Command(deserialize(fields)?),
+            "synthetic" => Self::Synthetic(deserialize(fields)?),
+            other => {
+                return Err(format!(
+                    "unknown protocol `{other}`, expected one of {}",
+                    Self::PROTOCOLS.map(|p| format!("`{p}`")).join(", ")
+                ));
+            }
+        })
     }
 
     fn is_network(&self) -> bool {
@@ -918,10 +960,16 @@ impl BackendConfig {
     }
 }
 
-fn deserialize<T: DeserializeOwned>(table: toml::Table) -> Result<T, String> {
-    toml::Value::Table(table)
-        .try_into()
-        .map_err(|e: toml::de::Error| e.message().trim().to_string())
+fn deserialize<T: DeserializeOwned>(table: serde_json::Map<String, Value>) -> Result<T, String> {
+    serde_path_to_error::deserialize(Value::Object(table)).map_err(|e| {
+        let path = e.path().to_string();
+        let message = e.into_inner().to_string();
+        if path == "." || message.contains("unknown field") || message.contains("unknown variant") {
+            message
+        } else {
+            format!("field `{path}`: {message}")
+        }
+    })
 }
 
 /// Checks a service URL: http or https, a host, and no credentials (those
@@ -1163,6 +1211,12 @@ mod tests {
         assert!(err.to_string().contains("unknown field `stepz`"), "{err}");
         let err = parse("protocol = \"dall-e\"").unwrap_err();
         assert!(err.to_string().contains("dall-e"), "{err}");
+        let err = parse("protocol = \"a1111\"\n[normal]\nweight = \"heavy\"").unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("field `normal.weight`: invalid type"),
+            "{err}"
+        );
         let err = parse("url = \"http://x\"").unwrap_err();
         assert!(
             err.to_string().contains("missing field `protocol`"),
