@@ -30,6 +30,7 @@ pub mod matcher_command;
 pub mod matcher_http;
 pub mod openai_chat;
 pub mod retry;
+pub mod synthetic;
 pub mod usage;
 
 #[cfg(test)]
