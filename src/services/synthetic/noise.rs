@@ -47,7 +47,7 @@ pub fn corrupt(clean: &GrayImage, noise: &MaskNoise, rng: &mut Rng) -> GrayImage
         .map(|(x, y, _)| (x, y))
         .collect();
     let base_radius = noise.radius * f64::from(width);
-    let mut radius = |rng: &mut Rng| base_radius * (0.5 + rng.next_f64());
+    let radius = |rng: &mut Rng| base_radius * (0.5 + rng.next_f64());
 
     if !inside.is_empty() {
         for _ in 0..noise.holes {

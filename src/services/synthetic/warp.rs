@@ -174,7 +174,7 @@ impl Misalignment {
         let (sx, sy) = self.source(x, y, width, height);
         let (fx, fy) = (sx.floor(), sy.floor());
         (fx >= 0.0 && fy >= 0.0 && fx < f64::from(width) && fy < f64::from(height))
-            .then(|| (fx as u32, fy as u32))
+            .then_some((fx as u32, fy as u32))
     }
 }
 
