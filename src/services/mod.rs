@@ -28,6 +28,7 @@ pub mod limiter;
 pub mod matcher;
 pub mod matcher_command;
 pub mod matcher_http;
+pub mod mock_agent;
 pub mod openai_chat;
 pub mod retry;
 pub mod synthetic;
