@@ -252,11 +252,7 @@ impl OpenAiChat {
         };
         Ok(ChatResponse {
             content,
-            usage: Usage::call(
-                tokens("prompt_tokens"),
-                tokens("completion_tokens"),
-                pricing,
-            ),
+            usage: pricing.call(tokens("prompt_tokens"), tokens("completion_tokens")),
             model: answer
                 .get("model")
                 .and_then(Value::as_str)
@@ -330,7 +326,7 @@ mod tests {
         assert_eq!(answer.finish_reason.as_deref(), Some("stop"));
         assert_eq!(answer.usage.prompt_tokens, 1117);
         assert_eq!(answer.usage.completion_tokens, 46);
-        let cost = answer.usage.cost_usd.unwrap();
+        let cost = answer.usage.cost_usd;
         assert!((cost - (1.117 * 2.5 + 0.046 * 10.0)).abs() < 1e-9, "{cost}");
 
         let sent = server.requests_to("/v1/chat/completions");

@@ -50,6 +50,8 @@ pub struct Workflow {
 pub struct ServiceSpec {
     pub name: String,
     pub config: serde_json::Value,
+    /// The table parsed and checked by the service layer.
+    pub parsed: crate::services::ServiceConfig,
 }
 
 /// A validated stage.
@@ -368,41 +370,11 @@ fn apply_overrides(tree: &mut Node, overrides: &Overrides) -> Result<(), Workflo
     }
 }
 
-/// Keys of a service table that change how a call is made, not what it
-/// returns: they stay out of cache keys, so raising a timeout reruns nothing.
-const OPERATIONAL_SERVICE_KEYS: &[&str] = &[
-    "url",
-    "api_key_env",
-    "max_concurrency",
-    "timeout_s",
-    "connect_timeout_s",
-    "retries",
-    "retry_base_ms",
-];
-
 impl ServiceSpec {
     /// What goes into cache keys: the protocol and every result-changing
-    /// setting (model, sampler, ...), never a secret or an endpoint address.
-    /// The endpoint's class (local or remote) is kept, since a local vLLM and a
-    /// hosted model of one name need not agree.
+    /// setting (model, sampler, ...), never a secret or an endpoint address;
+    /// see [`crate::services::ServiceConfig::identity`].
     pub fn identity(&self) -> serde_json::Value {
-        let mut identity = serde_json::Map::new();
-        if let serde_json::Value::Object(table) = &self.config {
-            for (key, value) in table {
-                if !OPERATIONAL_SERVICE_KEYS.contains(&key.as_str()) {
-                    identity.insert(key.clone(), value.clone());
-                }
-            }
-            if let Some(url) = table.get("url").and_then(|u| u.as_str()) {
-                let local = ["//127.", "//localhost", "//[::1]", "//0.0.0.0"]
-                    .iter()
-                    .any(|p| url.contains(p));
-                identity.insert(
-                    "endpoint".into(),
-                    serde_json::Value::String(if local { "local" } else { "remote" }.into()),
-                );
-            }
-        }
-        serde_json::Value::Object(identity)
+        self.parsed.identity()
     }
 }

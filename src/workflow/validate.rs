@@ -233,11 +233,24 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
             ));
             continue;
         }
+        // Templates named by the table are relative to the file that sets it.
+        let base_dir = origin
+            .as_ref()
+            .map_or_else(|| PathBuf::from("."), |o| o.base_dir());
+        let parsed =
+            match crate::services::ServiceConfig::from_json(&service_name, &config, &base_dir) {
+                Ok(parsed) => parsed,
+                Err(err) => {
+                    errors.push(WorkflowError::new(err.to_string(), origin));
+                    continue;
+                }
+            };
         services.insert(
             service_name.clone(),
             ServiceSpec {
                 name: service_name,
                 config,
+                parsed,
             },
         );
     }
