@@ -156,7 +156,8 @@ impl<'w> Session<'w> {
             .map(|(name, spec)| {
                 (
                     name.clone(),
-                    ServiceHandle::new(name.clone(), spec.config.clone()),
+                    ServiceHandle::new(name.clone(), spec.config.clone())
+                        .with_parsed(spec.parsed.clone()),
                 )
             })
             .collect();

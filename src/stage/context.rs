@@ -107,6 +107,8 @@ pub struct ServiceHandle {
     pub name: String,
     /// The `[services.NAME]` table after env expansion and `--service`.
     pub config: serde_json::Value,
+    /// The table parsed by the service layer, when the workflow parsed it.
+    pub parsed: Option<crate::services::ServiceConfig>,
     limit: usize,
     in_use: Mutex<usize>,
     freed: Condvar,
@@ -139,10 +141,19 @@ impl ServiceHandle {
         Self {
             name: name.into(),
             config,
+            parsed: None,
             limit,
             in_use: Mutex::new(0),
             freed: Condvar::new(),
         }
+    }
+
+    /// Attaches the parsed table; its `max_concurrency` (with the protocol's
+    /// default) becomes the limit.
+    pub fn with_parsed(mut self, parsed: crate::services::ServiceConfig) -> Self {
+        self.limit = parsed.transport.max_concurrency.max(1);
+        self.parsed = Some(parsed);
+        self
     }
 
     /// The `protocol` of the service table.
