@@ -1,1 +1,22 @@
-//! The material agent: the prompt image and text, and a tolerant parser of its replies.
+//! The material agent (section 3.4, appendix "Material Agent Prompt Design"):
+//! the prompt image (the part mask blended onto the reference, next to the
+//! unmarked reference), the prompt text rendered from `prompts/material_agent.md`,
+//! a tolerant parser of the multimodal model's replies, and the fallback used
+//! when no usable reply comes back (the paper's ablation baseline: a vote among
+//! the lowest-loss library materials).
+//!
+//! Talking to the model is not done here: the `agent.classify` stage sends what
+//! this module builds through the services layer.
+
+mod categories;
+mod fallback;
+mod prompt;
+mod reply;
+
+pub use categories::{Categories, DEFAULT_CATEGORIES};
+pub use fallback::{FALLBACK_VOTERS, vote_categories};
+pub use prompt::{
+    DEFAULT_MARK_ALPHA, DEFAULT_TEMPLATE, MARK_COLOR, PromptTemplate, PromptText, TemplateError,
+    prompt_image,
+};
+pub use reply::{ParseMethod, ParsedReply, ReplyError, corrective_message, parse_reply};
