@@ -1,0 +1,134 @@
+//! The built-in feature extractor: a fixed, seeded multi-scale bank of random
+//! convolution filters with ReLU and an average-pooling pyramid. Random
+//! convolutional networks are known to describe textures well (Ustyuzhaninov et
+//! al., "Texture synthesis using shallow convolutional networks with random
+//! filters", 2016), and this one needs no download, so matching and L_gram work
+//! offline and in CI. Its output is deterministic forever: the weights come from
+//! [`BUILTIN_SEED`] through the crate's own fixed generator.
+//!
+//! Layers (`rf1`..`rf4`), after normalising the input to about zero mean and
+//! unit range:
+//!
+//! | layer | input | filters | output resolution |
+//! |---|---|---|---|
+//! | `rf1` | image | 24 of 5x5 | 1 |
+//! | `rf2` | avg-pool of `rf1` | 32 of 3x3 | 1/2 |
+//! | `rf3` | avg-pool of `rf2` | 32 of 3x3 | 1/4 |
+//! | `rf4` | avg-pool of `rf3` | 32 of 3x3 | 1/8 |
+
+use super::net::{Conv, Network, Op, Trace};
+use super::{FeatureError, FeatureExtractor};
+use crate::imaging::Planar;
+use crate::util::Rng;
+
+/// The seed of the built-in filters. Changing it changes every cached match.
+pub const BUILTIN_SEED: u64 = 0x7e55_f10b_0000_0001;
+
+/// `(in channels, out channels, kernel size)` of the four convolutions.
+const LAYERS: [(usize, usize, usize); 4] = [(3, 24, 5), (24, 32, 3), (32, 32, 3), (32, 32, 3)];
+
+/// The built-in random-filter extractor.
+#[derive(Debug, Clone)]
+pub struct Builtin {
+    net: Network,
+}
+
+impl Default for Builtin {
+    fn default() -> Self {
+        Self::new()
+    }
+}
+
+impl Builtin {
+    /// The extractor (its filters are drawn from [`BUILTIN_SEED`]).
+    pub fn new() -> Self {
+        let mut rng = Rng::new(BUILTIN_SEED);
+        let mut ops = vec![Op::Normalize {
+            mean: vec![0.5],
+            std: vec![0.25],
+        }];
+        let mut taps = Vec::new();
+        for (i, &(cin, cout, k)) in LAYERS.iter().enumerate() {
+            if i > 0 {
+                ops.push(Op::AvgPool2);
+            }
+            // He initialisation keeps activations at a similar scale through the
+            // layers; biases spread the ReLU thresholds so that filters respond to
+            // both faint and strong structure.
+            let std = (2.0 / (cin * k * k) as f64).sqrt();
+            let weight = (0..cout * cin * k * k)
+                .map(|_| (rng.normal() * std) as f32)
+                .collect();
+            let bias = (0..cout).map(|_| (rng.normal() * 0.3) as f32).collect();
+            ops.push(Op::Conv(Conv::new(cin, cout, k, weight, bias)));
+            ops.push(Op::Relu);
+            taps.push((ops.len() - 1, format!("rf{}", i + 1)));
+        }
+        Self {
+            net: Network {
+                ops,
+                taps,
+                in_channels: 3,
+            },
+        }
+    }
+}
+
+impl FeatureExtractor for Builtin {
+    fn id(&self) -> &str {
+        "builtin-random-filters-v1"
+    }
+
+    fn layer_names(&self) -> Vec<String> {
+        self.net.taps.iter().map(|t| t.1.clone()).collect()
+    }
+
+    fn features(&self, image: &Planar) -> Result<Vec<Planar>, FeatureError> {
+        self.net.features(image)
+    }
+
+    fn forward(&self, image: &Planar) -> Result<Trace, FeatureError> {
+        self.net.forward(image)
+    }
+
+    fn backward(&self, trace: &Trace, grads: &[Planar]) -> Result<Planar, FeatureError> {
+        self.net.backward(trace, grads)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::super::net::tests::{check_directional_derivative, random_planar};
+    use super::*;
+
+    #[test]
+    fn shapes_and_determinism() {
+        let b = Builtin::new();
+        let img = random_planar(3, 40, 24, 1);
+        let maps = b.features(&img).unwrap();
+        let shapes: Vec<_> = maps
+            .iter()
+            .map(|m| (m.channels, m.width, m.height))
+            .collect();
+        assert_eq!(
+            shapes,
+            [(24, 40, 24), (32, 20, 12), (32, 10, 6), (32, 5, 3)]
+        );
+        assert_eq!(Builtin::new().features(&img).unwrap(), maps);
+        assert_eq!(b.forward(&img).unwrap().maps, maps);
+        assert!(maps.iter().all(|m| m.data.iter().any(|&v| v > 0.0)));
+        assert!(matches!(
+            b.features(&random_planar(1, 40, 24, 1)),
+            Err(FeatureError::Channels { .. })
+        ));
+        assert!(matches!(
+            b.features(&random_planar(3, 4, 24, 1)),
+            Err(FeatureError::TooSmall { .. })
+        ));
+    }
+
+    #[test]
+    fn backward_matches_finite_differences() {
+        check_directional_derivative(&Builtin::new().net, &random_planar(3, 18, 16, 4), 5);
+    }
+}
