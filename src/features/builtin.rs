@@ -6,12 +6,16 @@
 //! offline and in CI. Its output is deterministic forever: the weights come from
 //! [`BUILTIN_SEED`] through the crate's own fixed generator.
 //!
-//! Layers (`rf1`..`rf4`), after normalising the input to about zero mean and
-//! unit range:
+//! Each layer is a convolution, a ReLU and a 9x9 box blur; the blurred ReLU
+//! responses are the layer's features (local "texture energy", as in classic
+//! filter-bank texture descriptors), and the next layer starts from their 2x2
+//! average pool. The blur matters for eq. 1, which compares feature maps pixel
+//! by pixel: without it, two views of the same texture at different phases
+//! differ more than a texture and a blurred, featureless one.
 //!
 //! | layer | input | filters | output resolution |
 //! |---|---|---|---|
-//! | `rf1` | image | 24 of 5x5 | 1 |
+//! | `rf1` | image, normalised to about zero mean and unit range | 24 of 5x5 | 1 |
 //! | `rf2` | avg-pool of `rf1` | 32 of 3x3 | 1/2 |
 //! | `rf3` | avg-pool of `rf2` | 32 of 3x3 | 1/4 |
 //! | `rf4` | avg-pool of `rf3` | 32 of 3x3 | 1/8 |
@@ -26,6 +30,9 @@ pub const BUILTIN_SEED: u64 = 0x7e55_f10b_0000_0001;
 
 /// `(in channels, out channels, kernel size)` of the four convolutions.
 const LAYERS: [(usize, usize, usize); 4] = [(3, 24, 5), (24, 32, 3), (32, 32, 3), (32, 32, 3)];
+
+/// Radius of the box blur after each ReLU (a 9x9 window).
+const ENERGY_RADIUS: usize = 4;
 
 /// The built-in random-filter extractor.
 #[derive(Debug, Clone)]
@@ -62,6 +69,7 @@ impl Builtin {
             let bias = (0..cout).map(|_| (rng.normal() * 0.3) as f32).collect();
             ops.push(Op::Conv(Conv::new(cin, cout, k, weight, bias)));
             ops.push(Op::Relu);
+            ops.push(Op::BoxBlur(ENERGY_RADIUS));
             taps.push((ops.len() - 1, format!("rf{}", i + 1)));
         }
         Self {
@@ -76,7 +84,7 @@ impl Builtin {
 
 impl FeatureExtractor for Builtin {
     fn id(&self) -> &str {
-        "builtin-random-filters-v1"
+        "builtin-random-filters-v2"
     }
 
     fn layer_names(&self) -> Vec<String> {

@@ -96,12 +96,14 @@ pub fn normalised_distance(a: &[Planar], b: &[Planar]) -> Result<f64, FeatureErr
                 .collect()
         };
         let (na, nb) = (norms(fa), norms(fb));
+        let mut layer = 0.0f64;
         for c in 0..fa.channels {
             for i in 0..p {
                 let d = fa.data[c * p + i] / na[i] - fb.data[c * p + i] / nb[i];
-                total += f64::from(d * d);
+                layer += f64::from(d * d);
             }
         }
+        total += layer / p.max(1) as f64;
     }
     Ok(total)
 }
@@ -163,7 +165,7 @@ mod tests {
         // Opposite unit vectors differ by 2 in length: squared 4 per pixel.
         let neg = a.clone().map_data(|x| -x);
         let d = normalised_distance(std::slice::from_ref(&a), &[neg]).unwrap();
-        assert!((d - 4.0 * 16.0).abs() < 1e-3, "{d}");
+        assert!((d - 4.0).abs() < 1e-3, "{d}");
         assert!(normalised_distance(std::slice::from_ref(&a), &[]).is_err());
     }
 }

@@ -17,6 +17,7 @@
 
 mod builtin;
 pub mod gram;
+pub mod matching;
 mod net;
 mod vgg;
 mod weights;

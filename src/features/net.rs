@@ -69,6 +69,8 @@ pub(crate) enum Op {
     MaxPool2,
     /// 2x2 average pooling, stride 2; an odd last row or column is dropped.
     AvgPool2,
+    /// Per-channel mean over a `(2r + 1)^2` window, zero padded (so it is its own adjoint).
+    BoxBlur(usize),
 }
 
 /// Ops in order, with the outputs that are returned as features.
@@ -188,7 +190,48 @@ fn forward_op(op: &Op, x: &Planar) -> Planar {
         }
         Op::MaxPool2 => pool(x, |a, b, c, d| a.max(b).max(c).max(d)),
         Op::AvgPool2 => pool(x, |a, b, c, d| 0.25 * (a + b + c + d)),
+        Op::BoxBlur(r) => box_blur(x, *r),
     }
+}
+
+/// Separable box filter with zero padding and a fixed `1 / (2r + 1)^2` weight.
+fn box_blur(x: &Planar, r: usize) -> Planar {
+    let (w, h) = (x.width, x.height);
+    let norm = 1.0 / ((2 * r + 1) * (2 * r + 1)) as f32;
+    let mut y = Planar::zeros(x.channels, w, h);
+    y.data
+        .par_chunks_mut(w * h)
+        .enumerate()
+        .for_each(|(c, plane)| {
+            let src = &x.data[c * w * h..(c + 1) * w * h];
+            let mut rows = vec![0.0f32; w * h];
+            for yy in 0..h {
+                let row = &src[yy * w..(yy + 1) * w];
+                let mut acc: f32 = row[..r.min(w)].iter().sum();
+                for xx in 0..w {
+                    if xx + r < w {
+                        acc += row[xx + r];
+                    }
+                    rows[yy * w + xx] = acc;
+                    if xx >= r {
+                        acc -= row[xx - r];
+                    }
+                }
+            }
+            for xx in 0..w {
+                let mut acc: f32 = (0..r.min(h)).map(|yy| rows[yy * w + xx]).sum();
+                for yy in 0..h {
+                    if yy + r < h {
+                        acc += rows[(yy + r) * w + xx];
+                    }
+                    plane[yy * w + xx] = acc * norm;
+                    if yy >= r {
+                        acc -= rows[(yy - r) * w + xx];
+                    }
+                }
+            }
+        });
+    y
 }
 
 fn backward_op(op: &Op, x: &Planar, y: &Planar, g: &Planar) -> Planar {
@@ -203,6 +246,7 @@ fn backward_op(op: &Op, x: &Planar, y: &Planar, g: &Planar) -> Planar {
             out
         }
         Op::Conv(conv) => convolve(g, conv.cin, conv.k, &conv.flipped, None),
+        Op::BoxBlur(r) => box_blur(g, *r),
         Op::Relu => {
             let mut out = g.clone();
             out.data
@@ -383,6 +427,30 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn box_blur_matches_window_means() {
+        let x = random_planar(2, 9, 7, 3);
+        for r in [1, 2, 4] {
+            let fast = box_blur(&x, r);
+            let slow = Planar::from_fn(2, 9, 7, |c, px, py| {
+                let mut s = 0.0;
+                for yy in py.saturating_sub(r)..(py + r + 1).min(7) {
+                    for xx in px.saturating_sub(r)..(px + r + 1).min(9) {
+                        s += x.get(c, xx as u32, yy as u32);
+                    }
+                }
+                s / ((2 * r + 1) * (2 * r + 1)) as f32
+            });
+            let worst = fast
+                .data
+                .iter()
+                .zip(&slow.data)
+                .map(|(a, b)| (a - b).abs())
+                .fold(0.0, f32::max);
+            assert!(worst < 1e-5, "radius {r}: {worst}");
+        }
+    }
+
+    #[test]
     fn convolution_matches_direct_sum_across_band_edges() {
         // Width 70 makes bands of 58 rows, so a 130-row image has three bands.
         for (cin, cout, k, w, h) in [
@@ -478,8 +546,9 @@ pub(crate) mod tests {
                 Op::Relu,
                 Op::AvgPool2,
                 Op::Conv(random_conv(4, 3, 1, 5)),
+                Op::BoxBlur(2),
             ],
-            taps: vec![(2, "a".into()), (5, "b".into()), (7, "c".into())],
+            taps: vec![(2, "a".into()), (5, "b".into()), (8, "c".into())],
             in_channels: 3,
         };
         check_directional_derivative(&net, &random_planar(3, 13, 10, 9), 11);
