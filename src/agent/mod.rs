@@ -5,15 +5,17 @@
 //! when no usable reply comes back (the paper's ablation baseline: a vote among
 //! the lowest-loss library materials).
 //!
-//! Talking to the model is not done here: the `agent.classify` stage sends what
-//! this module builds through the services layer.
+//! The conversation logic ([`classify`]) takes the chat as a closure; the
+//! `agent.classify` stage plugs in the services layer's chat adapter.
 
 mod categories;
+mod classify;
 mod fallback;
 mod prompt;
 mod reply;
 
 pub use categories::{Categories, DEFAULT_CATEGORIES};
+pub use classify::{Classification, DEFAULT_RETRIES, Role, Source, Turn, classify};
 pub use fallback::{FALLBACK_VOTERS, vote_categories};
 pub use prompt::{
     DEFAULT_MARK_ALPHA, DEFAULT_TEMPLATE, MARK_COLOR, PromptTemplate, PromptText, TemplateError,
