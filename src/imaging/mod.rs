@@ -9,7 +9,7 @@
 //! extractors of [`crate::features`] are [`Planar`]: channel-major `f32` planes.
 //! Filters are plain loops that rayon splits into rows.
 
-mod align;
+pub mod align;
 mod components;
 mod filters;
 mod ops;
