@@ -6,6 +6,7 @@
 
 pub mod command;
 pub mod masks_align;
+pub mod materials_match;
 
 use std::sync::OnceLock;
 
@@ -18,6 +19,7 @@ pub fn registry() -> &'static Registry {
         Registry::new(vec![
             Box::new(Kind::<command::Command>::new()),
             Box::new(Kind::<masks_align::MasksAlign>::new()),
+            Box::new(Kind::<materials_match::MaterialsMatch>::new()),
         ])
         .expect("stage kind names are unique")
     })
