@@ -2,6 +2,7 @@
 //! `cargo run --example bench_features [--release]`.
 
 use std::time::Instant;
+use texpro_flow::features::matching::{Exemplar, MatchParams, match_part, prepare_query};
 use texpro_flow::features::{Builtin, FeatureExtractor, gram, gram_vjp};
 use texpro_flow::imaging::{AlignParams, Mask, Planar, align};
 use texpro_flow::util::Rng;
@@ -56,5 +57,41 @@ fn main() {
     });
     time("masks.align 512x512", 10, || {
         align(&mask, &mask, &AlignParams::default()).unwrap()
+    });
+
+    // Matching one 300x200 part against 8 exemplars of 512x512 (3 scales, K = 4).
+    let exemplars: Vec<Exemplar> = (0..8)
+        .map(|i| Exemplar {
+            material: format!("m{i}"),
+            category: "wood".into(),
+            image: Planar::from_fn(3, 512, 512, |c, x, y| {
+                (((x * (i + 1) + y * (c + 2)) % 17) as f32 / 17.0).min(1.0)
+            }),
+        })
+        .collect();
+    let reference = image::RgbImage::from_fn(512, 512, |x, y| {
+        image::Rgb([(x % 251) as u8, (y % 241) as u8, 90])
+    });
+    let part = Mask::from_fn(512, 512, |x, y| {
+        image::Luma([if (100..400).contains(&x) && (150..350).contains(&y) {
+            255
+        } else {
+            0
+        }])
+    });
+    let params = MatchParams::default();
+    let query = time("matching: prepare query", 3, || {
+        prepare_query(&reference, &part, &builtin, &params).unwrap()
+    });
+    time("matching: one part, 8 materials", 1, || {
+        match_part(
+            &query,
+            &exemplars,
+            &["wood".to_string()],
+            &builtin,
+            &params,
+            1,
+        )
+        .unwrap()
     });
 }
