@@ -12,7 +12,8 @@ items=${1:-1000}
 jobs=${2:-2}
 root=$(cd "$(dirname "$0")/.." && pwd)
 cargo build --release --quiet --manifest-path "$root/Cargo.toml"
-bin=${CARGO_TARGET_DIR:-$root/target}/release/texpro-flow
+target=$(cargo metadata --format-version 1 --no-deps --manifest-path "$root/Cargo.toml" | python3 -c 'import json,sys; print(json.load(sys.stdin)["target_directory"])')
+bin=$target/release/texpro-flow
 work=$(mktemp -d)
 trap 'rm -rf "$work"' EXIT
 cd "$work"
