@@ -19,6 +19,9 @@ pub struct Cli {
     /// Print only failures and the final summary.
     #[arg(short, long, global = true)]
     pub quiet: bool,
+    /// An extra folder of procedural materials (`<category>/<name>.toml`).
+    #[arg(long, global = true, value_name = "DIR")]
+    pub materials: Vec<PathBuf>,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -125,6 +128,16 @@ pub enum Command {
         #[command(flatten)]
         workflow: WorkflowArgs,
     },
+    /// The procedural material library: list, render, contact sheet, self-fit.
+    Materials {
+        #[command(subcommand)]
+        command: MaterialsCommand,
+    },
+    /// Benchmarks (not tests): `bench materials`, `bench raycast`.
+    Bench {
+        #[command(subcommand)]
+        command: BenchCommand,
+    },
     /// Remove what no entry needs; with --max-size, least recently used entries
     /// too (never what the latest run of a workflow needs).
     Gc {
@@ -134,6 +147,52 @@ pub enum Command {
         #[arg(long, value_name = "SIZE")]
         max_size: Option<String>,
     },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum MaterialsCommand {
+    /// Every material with its category.
+    List {
+        /// An array of objects with at least `name` and `category`.
+        #[arg(long)]
+        json: bool,
+    },
+    /// All maps of one material plus its exemplar render.
+    Render {
+        /// A library name or a graph file.
+        material: String,
+        #[arg(long, default_value_t = 512)]
+        size: usize,
+        #[arg(long, value_name = "DIR")]
+        out: PathBuf,
+    },
+    /// A labelled contact sheet of every library material.
+    Sheet {
+        #[arg(long, value_name = "PNG")]
+        out: PathBuf,
+        /// Side of each thumbnail in pixels.
+        #[arg(long, default_value_t = 160)]
+        thumb: usize,
+    },
+    /// Perturb a material's differentiable params, then fit them back to its
+    /// exemplar by gradient descent (proves the gradients end to end).
+    Fit {
+        material: String,
+        #[arg(long, default_value_t = 0.2)]
+        perturb: f32,
+        #[arg(long, default_value_t = 200)]
+        iters: usize,
+        #[arg(long, default_value_t = 128)]
+        size: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Forward and forward+backward time of the library's largest graph at 512^2 and 2048^2.
+    Materials,
 }
 
 fn parse_shard(text: &str) -> Result<(usize, usize), String> {
@@ -226,6 +285,8 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Stages { json, markdown } => cmd_stages(json, markdown),
         Command::Verify { workflow } => cmd_verify(&workflow),
         Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
+        Command::Materials { command } => cmd_materials(&cli.materials, command),
+        Command::Bench { command } => cmd_bench(&cli.materials, command),
     };
     Ok(code)
 }
@@ -708,4 +769,88 @@ fn cmd_gc(args: &WorkflowArgs, max_size: Option<&str>) -> i32 {
         );
     }
     0
+}
+
+fn library(dirs: &[PathBuf]) -> Result<crate::material::library::Library, i32> {
+    let mut library = crate::material::library::Library::embedded().map_err(|err| {
+        eprintln!("error: the embedded material library: {err}");
+        1
+    })?;
+    for dir in dirs {
+        library =
+            crate::material::library::Library::with_user_dir_onto(library, dir).map_err(|err| {
+                eprintln!("error: {err}");
+                EXIT_INVALID
+            })?;
+    }
+    Ok(library)
+}
+
+fn cmd_materials(dirs: &[PathBuf], command: MaterialsCommand) -> i32 {
+    use crate::material::commands;
+    let library = match library(dirs) {
+        Ok(library) => library,
+        Err(code) => return code,
+    };
+    let mut out = std::io::stdout().lock();
+    let result = match command {
+        MaterialsCommand::List { json } => commands::list(&library, json, &mut out),
+        MaterialsCommand::Render {
+            material,
+            size,
+            out: dir,
+        } => commands::render(&library, &material, size, &dir).map(|written| {
+            for path in written {
+                let _ = writeln!(out, "{}", path.display());
+            }
+        }),
+        MaterialsCommand::Sheet { out: path, thumb } => commands::sheet(&library, &path, thumb)
+            .map(|()| {
+                let _ = writeln!(out, "{}", path.display());
+            }),
+        MaterialsCommand::Fit {
+            material,
+            perturb,
+            iters,
+            size,
+            seed,
+        } => {
+            let options = crate::material::fit::FitOptions {
+                perturb,
+                iters,
+                size,
+                seed,
+                ..Default::default()
+            };
+            commands::fit(&library, &material, &options, &mut out).map(|_| ())
+        }
+    };
+    match result {
+        Ok(()) => 0,
+        Err(err) => {
+            eprintln!("error: {err}");
+            match err {
+                commands::CommandError::Io(_) | commands::CommandError::Png(_) => 1,
+                _ => EXIT_INVALID,
+            }
+        }
+    }
+}
+
+fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
+    match command {
+        BenchCommand::Materials => {
+            let library = match library(dirs) {
+                Ok(library) => library,
+                Err(code) => return code,
+            };
+            match crate::material::commands::bench(&library, &mut std::io::stdout().lock()) {
+                Ok(()) => 0,
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
+    }
 }
