@@ -128,6 +128,14 @@ pub enum Command {
         #[command(flatten)]
         workflow: WorkflowArgs,
     },
+    /// One static HTML page with the images of every item (default `<out>/report/`).
+    Report {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// The folder to write `index.html` and its images to.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
     /// The procedural material library: list, render, contact sheet, self-fit.
     Materials {
         #[command(subcommand)]
@@ -285,6 +293,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Stages { json, markdown } => cmd_stages(json, markdown),
         Command::Verify { workflow } => cmd_verify(&workflow),
         Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
+        Command::Report { workflow, out } => cmd_report(&workflow, out.as_deref()),
         Command::Materials { command } => cmd_materials(&cli.materials, command),
         Command::Bench { command } => cmd_bench(&cli.materials, command),
     };
@@ -851,6 +860,28 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                     1
                 }
             }
+        }
+    }
+}
+
+fn cmd_report(args: &WorkflowArgs, out: Option<&std::path::Path>) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    match crate::report::write(&workflow, out) {
+        Ok(summary) => {
+            println!(
+                "{} ({} items, {} images)",
+                summary.index.display(),
+                summary.items,
+                summary.images
+            );
+            0
+        }
+        Err(err) => {
+            eprintln!("error: {err}");
+            1
         }
     }
 }

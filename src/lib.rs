@@ -27,6 +27,7 @@ pub mod imaging;
 pub mod material;
 pub mod optim;
 pub mod render;
+pub mod report;
 pub mod services;
 pub mod stage;
 pub mod stages;
