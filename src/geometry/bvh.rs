@@ -87,11 +87,15 @@ impl Hit {
 /// A BVH over a triangle set, ready for ray queries from many threads.
 pub struct Bvh {
     /// `None` when there are no triangles.
-    tree: Option<CwBvh>,
+    pub(super) tree: Option<CwBvh>,
     /// Triangles in the tree's primitive order.
-    triangles: Vec<RtTriangle>,
+    pub(super) triangles: Vec<RtTriangle>,
     /// For each entry of `triangles`, the caller's triangle index.
-    ids: Vec<u32>,
+    pub(super) ids: Vec<u32>,
+    /// Shared vertex positions and, for each entry of `triangles`, its corners
+    /// in them: lets per-vertex work (projection) be done once per vertex.
+    pub(super) positions: Vec<Vec3>,
+    pub(super) corners: Vec<[u32; 3]>,
     /// Time spent building (for benchmarks).
     build_time: Duration,
 }
@@ -99,21 +103,31 @@ pub struct Bvh {
 impl Bvh {
     /// Builds over a mesh's triangles.
     pub fn new(mesh: &Mesh) -> Bvh {
-        let corners: Vec<[Vec3; 3]> = (0..mesh.triangle_count())
-            .map(|t| mesh.triangle_positions(t))
-            .collect();
-        Bvh::from_triangles(&corners)
+        Bvh::from_indexed(mesh.positions.clone(), &mesh.triangles)
     }
 
     /// Builds over triangles given by their corners; hits report indices into `corners`.
     pub fn from_triangles(corners: &[[Vec3; 3]]) -> Bvh {
+        let positions = corners.iter().flatten().copied().collect();
+        let triangles: Vec<[u32; 3]> = (0..corners.len() as u32)
+            .map(|t| [3 * t, 3 * t + 1, 3 * t + 2])
+            .collect();
+        Bvh::from_indexed(positions, &triangles)
+    }
+
+    /// Builds over indexed triangles; hits report indices into `triangles`.
+    /// Every index must be in range.
+    pub fn from_indexed(positions: Vec<Vec3>, triangles: &[[u32; 3]]) -> Bvh {
         let start = Instant::now();
-        let tris: Vec<Triangle> = corners
+        let tris: Vec<Triangle> = triangles
             .iter()
-            .map(|[a, b, c]| Triangle {
-                v0: (*a).into(),
-                v1: (*b).into(),
-                v2: (*c).into(),
+            .map(|t| {
+                let [a, b, c] = t.map(|i| Vec3A::from(positions[i as usize]));
+                Triangle {
+                    v0: a,
+                    v1: b,
+                    v2: c,
+                }
             })
             .collect();
         if tris.is_empty() {
@@ -121,6 +135,8 @@ impl Bvh {
                 tree: None,
                 triangles: Vec::new(),
                 ids: Vec::new(),
+                positions,
+                corners: Vec::new(),
                 build_time: start.elapsed(),
             };
         }
@@ -130,14 +146,17 @@ impl Bvh {
             &mut Duration::default(),
         );
         let ids = tree.primitive_indices.clone();
-        let triangles = ids
+        let rt = ids
             .iter()
             .map(|&i| RtTriangle::from(&tris[i as usize]))
             .collect();
+        let corners = ids.iter().map(|&i| triangles[i as usize]).collect();
         Bvh {
             tree: Some(tree),
-            triangles,
+            triangles: rt,
             ids,
+            positions,
+            corners,
             build_time: start.elapsed(),
         }
     }

@@ -10,6 +10,7 @@
 //! [`views`] places the candidate cameras and implements the paper's view
 //! selection (appendix "Camera Views Selection").
 
+pub mod bench;
 pub mod bvh;
 pub mod camera;
 pub mod error;
@@ -19,6 +20,7 @@ pub mod load;
 pub mod mesh;
 pub mod meshfile;
 pub mod obj;
+pub mod primary;
 pub mod render;
 pub mod source;
 pub mod summary;

@@ -24,10 +24,11 @@ use image::{GrayImage, ImageBuffer, Luma, Rgb, RgbImage};
 use rayon::prelude::*;
 use serde::{Deserialize, Serialize};
 
-use super::bvh::{Bvh, Ray};
+use super::bvh::{Bvh, Hit, Ray};
 use super::camera::Camera;
 use super::error::GeometryError;
 use super::mesh::Mesh;
+use super::primary::primary_hits;
 use crate::util::Rng;
 
 /// Side of the square pixel tiles traced together.
@@ -67,13 +68,26 @@ where
     out
 }
 
-/// Per pixel, the index of the triangle seen through its centre, or [`NO_HIT`].
-pub fn trace_triangle_ids(bvh: &Bvh, camera: &Camera) -> Vec<u32> {
+/// Per pixel, the primary hit through its centre (exact; see [`super::primary`]).
+pub fn trace_primary(bvh: &Bvh, camera: &Camera) -> Vec<Option<Hit>> {
+    primary_hits(bvh, camera)
+}
+
+/// The same as [`trace_primary`], one BVH query per pixel ray: the reference
+/// the benchmark compares against.
+pub fn trace_primary_rays(bvh: &Bvh, camera: &Camera) -> Vec<Option<Hit>> {
     let frame = camera.ray_frame();
     render_pixels(camera.width, camera.height, |x, y| {
         bvh.closest_hit(&frame.ray(x as f32 + 0.5, y as f32 + 0.5))
-            .map_or(NO_HIT, |h| h.triangle)
     })
+}
+
+/// Per pixel, the index of the triangle seen through its centre, or [`NO_HIT`].
+pub fn trace_triangle_ids(bvh: &Bvh, camera: &Camera) -> Vec<u32> {
+    trace_primary(bvh, camera)
+        .into_iter()
+        .map(|h| h.map_or(NO_HIT, |h| h.triangle))
+        .collect()
 }
 
 /// Per pixel, 0 for background or `part + 1`.
@@ -190,35 +204,41 @@ impl GBuffer {
 /// Traces the G-buffer of `mesh` seen by `camera`.
 pub fn trace_gbuffer(mesh: &Mesh, bvh: &Bvh, camera: &Camera) -> GBuffer {
     let frame = camera.ray_frame();
-    let pixels = render_pixels(camera.width, camera.height, |x, y| {
-        let ray = frame.ray(x as f32 + 0.5, y as f32 + 0.5);
-        let hit = bvh.closest_hit(&ray)?;
-        let tri = mesh.triangles[hit.triangle as usize];
-        let corners = tri.map(|i| mesh.positions[i as usize]);
-        let mut geometric = (corners[1] - corners[0])
-            .cross(corners[2] - corners[0])
-            .normalize_or_zero();
-        let mut shading = hit
-            .interpolate(tri.map(|i| mesh.normals[i as usize]))
-            .normalize_or_zero();
-        if geometric.dot(ray.direction) > 0.0 {
-            geometric = -geometric;
-            shading = -shading;
-        }
-        if shading == Vec3::ZERO {
-            shading = geometric;
-        }
-        Some(SurfaceHit {
-            triangle: hit.triangle,
-            part: mesh.triangle_parts[hit.triangle as usize],
-            t: hit.t,
-            barycentric: hit.barycentric,
-            position: ray.at(hit.t),
-            geometric_normal: geometric,
-            shading_normal: shading,
-            uv: hit.interpolate(tri.map(|i| mesh.uvs[i as usize])),
+    let hits = trace_primary(bvh, camera);
+    let pixels = hits
+        .par_iter()
+        .enumerate()
+        .map(|(i, hit)| {
+            let hit = (*hit)?;
+            let (x, y) = (i as u32 % camera.width, i as u32 / camera.width);
+            let ray = frame.ray(x as f32 + 0.5, y as f32 + 0.5);
+            let tri = mesh.triangles[hit.triangle as usize];
+            let corners = tri.map(|i| mesh.positions[i as usize]);
+            let mut geometric = (corners[1] - corners[0])
+                .cross(corners[2] - corners[0])
+                .normalize_or_zero();
+            let mut shading = hit
+                .interpolate(tri.map(|i| mesh.normals[i as usize]))
+                .normalize_or_zero();
+            if geometric.dot(ray.direction) > 0.0 {
+                geometric = -geometric;
+                shading = -shading;
+            }
+            if shading == Vec3::ZERO {
+                shading = geometric;
+            }
+            Some(SurfaceHit {
+                triangle: hit.triangle,
+                part: mesh.triangle_parts[hit.triangle as usize],
+                t: hit.t,
+                barycentric: hit.barycentric,
+                position: ray.at(hit.t),
+                geometric_normal: geometric,
+                shading_normal: shading,
+                uv: hit.interpolate(tri.map(|i| mesh.uvs[i as usize])),
+            })
         })
-    });
+        .collect();
     GBuffer {
         camera: *camera,
         pixels,
@@ -633,7 +653,7 @@ mod tests {
 
         // Inside the cube (camera within it, faces seen from the back): every
         // hemisphere is blocked by the other faces, so all is black.
-        mesh.positions.iter_mut().for_each(|p| *p *= 4.0);
+        mesh.positions.iter_mut().for_each(|p| *p *= 5.0);
         let bvh = Bvh::new(&mesh);
         let gbuffer = trace_gbuffer(&mesh, &bvh, &camera);
         let image = white_render(&bvh, &gbuffer, &options);

@@ -89,7 +89,11 @@ impl ViewGrid {
                 "at least one elevation is needed",
             ));
         }
-        if let Some(e) = self.elevations_deg.iter().find(|e| e.is_nan() || e.abs() >= 90.0) {
+        if let Some(e) = self
+            .elevations_deg
+            .iter()
+            .find(|e| e.is_nan() || e.abs() >= 90.0)
+        {
             return Err(GeometryError::param(
                 "elevations",
                 format!("{e} is not strictly between -90 and 90 degrees"),
