@@ -5,6 +5,8 @@
 //! stage table are generated from this list.
 
 pub mod command;
+pub mod masks_segment;
+pub mod references_generate;
 
 use std::sync::OnceLock;
 
@@ -14,8 +16,12 @@ use crate::stage::{Kind, Registry};
 pub fn registry() -> &'static Registry {
     static REGISTRY: OnceLock<Registry> = OnceLock::new();
     REGISTRY.get_or_init(|| {
-        Registry::new(vec![Box::new(Kind::<command::Command>::new())])
-            .expect("stage kind names are unique")
+        Registry::new(vec![
+            Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
+            Box::new(Kind::<masks_segment::MasksSegment>::new()),
+        ])
+        .expect("stage kind names are unique")
     })
 }
 

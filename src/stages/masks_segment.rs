@@ -1,0 +1,490 @@
+//! `masks.segment`: the matcher mask `M_I` of every part in every selected
+//! view where it is visible (section 3.3, appendix "Smoothing Matcher Masks").
+//!
+//! Each call gives the matcher the in-context example of the view (the white
+//! render and the part's rendered mask `M_R`) and the view's reference image
+//! as the target. Calls are independent, so they run in parallel; the
+//! service's `max_concurrency` bounds how many reach it at once. The
+//! `synthetic` matcher needs no server: it warps `M_R` by the misalignment
+//! recorded in the synthetic ground truth and corrupts it (speckle, holes,
+//! blobs) for `masks.align` to clean.
+
+use rayon::prelude::*;
+use serde_json::json;
+
+use super::references_generate::{
+    SelectedViews, ViewImage, read_reference, read_truth, service_config, service_error,
+    write_json, write_png,
+};
+use crate::services::config::BackendConfig;
+use crate::services::synthetic::{self, MaskNoise};
+use crate::services::{MatchRequest, codec};
+use crate::stage::{ArtifactType, ErrorClass, Port, StageContext, StageError, StageKind};
+use crate::util::{Rng, derive_seed};
+
+/// The `masks.segment` stage kind.
+pub struct MasksSegment;
+
+crate::stage_params! {
+    /// Params of `masks.segment`.
+    pub struct SegmentParams {
+        /// Rendered pixels a part needs in a view to be segmented there.
+        pub min_pixels: u64 = 1,
+        /// Segment every visible part in every selected view (`true`), or
+        /// each part only in its assigned view (`false`).
+        pub all_views: bool = true,
+    }
+}
+
+/// The index file written next to the masks.
+pub const INDEX: &str = "masks.json";
+
+/// The file name of the mask of part `part` in view `view`.
+pub fn mask_file(view: usize, part: usize) -> String {
+    format!("view-{view:02}_part-{part:02}.png")
+}
+
+/// What answers one call: a matcher service or the synthetic stand-in.
+type Segmenter = Box<dyn Fn(&Job, &MatchRequest) -> Result<image::GrayImage, StageError> + Sync>;
+
+/// A finished call: the job's index and the part's pixels before and after.
+struct Segmented {
+    job: usize,
+    rendered: u64,
+    matched: u64,
+}
+
+/// One call to make.
+struct Job {
+    view: usize,
+    part: usize,
+    mask_id: u16,
+    name: String,
+    assigned: bool,
+}
+
+impl StageKind for MasksSegment {
+    type Params = SegmentParams;
+
+    const KIND: &'static str = "masks.segment";
+    const VERSION: u32 = 1;
+    const DOC: &'static str = "Segments every part in the reference images with a matcher service, using the view's white render and the part's rendered mask as the in-context example. The `synthetic` matcher warps the rendered mask by the synthetic ground truth and adds noise.";
+    const SERVICE: Option<&'static str> = Some("matcher");
+
+    fn inputs(_params: &SegmentParams) -> Option<Vec<Port>> {
+        Some(vec![
+            Port::new("selection", ArtifactType::Json, "the `selection` of `views.select`"),
+            Port::new("views", ArtifactType::Images, "the view images of `views.select`"),
+            Port::new("references", ArtifactType::Images, "the references of `references.generate`"),
+            Port::new("truth", ArtifactType::Json, "the ground truth of `references.generate` (needed by the `synthetic` matcher only)").optional(),
+        ])
+    }
+
+    fn outputs(_params: &SegmentParams) -> Vec<Port> {
+        vec![Port::new(
+            "masks",
+            ArtifactType::Images,
+            "one mask PNG per part and view, and `masks.json`",
+        )]
+    }
+
+    fn run(params: &SegmentParams, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
+        let item = ctx.item()?;
+        let config = service_config(ctx)?;
+        let views = SelectedViews::read(ctx.input("selection")?, ctx.input("views")?)?;
+        let references = ctx.input("references")?.to_path_buf();
+        let out_dir = ctx.output("masks")?;
+
+        let mut jobs = Vec::new();
+        for view in &views.views {
+            for part in &views.parts {
+                let assigned = part.view == Some(view.index);
+                if params.all_views || assigned {
+                    jobs.push(Job {
+                        view: view.index,
+                        part: part.index,
+                        mask_id: part.mask_id,
+                        name: part.name.clone(),
+                        assigned,
+                    });
+                }
+            }
+        }
+
+        let backend: Segmenter = match &config.backend {
+            BackendConfig::Synthetic(synthetic_config) => {
+                let truth = match ctx.input_opt("truth") {
+                        Some(path) => read_truth(path)?,
+                        None => None,
+                    }
+                    .ok_or_else(|| {
+                        StageError::input(format!(
+                            "item `{}`: the synthetic matcher needs the ground truth of synthetic references; wire `truth = \"references.truth\"` and use a `synthetic` diffusion service",
+                            item.id
+                        ))
+                    })?;
+                let noise = MaskNoise::from_config(synthetic_config);
+                let seed = ctx.seed;
+                let id = item.id.clone();
+                tracing::info!(item = %item.id, "masks from the synthetic matcher (offline, not Matcher)");
+                Box::new(move |job: &Job, request: &MatchRequest| {
+                    let view =
+                        truth
+                            .views
+                            .iter()
+                            .find(|v| v.view == job.view)
+                            .ok_or_else(|| {
+                                StageError::input(format!(
+                                    "the synthetic ground truth has no view {}",
+                                    job.view
+                                ))
+                            })?;
+                    let warped = view.misalignment.warp_mask(&request.reference_mask);
+                    let mut rng = Rng::new(derive_seed(&[
+                        &seed.to_le_bytes(),
+                        id.as_bytes(),
+                        b"segment",
+                        &(job.view as u64).to_le_bytes(),
+                        &(job.part as u64).to_le_bytes(),
+                    ]));
+                    Ok(synthetic::corrupt(&warped, &noise, &mut rng))
+                })
+            }
+            _ => {
+                let matcher = crate::services::connect_matcher(&config).map_err(service_error)?;
+                Box::new(move |_job: &Job, request: &MatchRequest| {
+                    matcher.segment(request).map_err(service_error)
+                })
+            }
+        };
+
+        // Decode each view's images once; the jobs of a view share them.
+        let mut view_images = Vec::new();
+        for view in &views.views {
+            view_images.push((
+                view.index,
+                views.image(view.index, ViewImage::White)?.to_rgb8(),
+                read_reference(&references, view.index)?,
+                views.image(view.index, ViewImage::Mask)?.to_luma16(),
+            ));
+        }
+        let cancel = ctx.cancel;
+        let results: Vec<Result<Option<Segmented>, StageError>> = jobs
+            .par_iter()
+            .enumerate()
+            .map(|(i, job)| {
+                if cancel.load(std::sync::atomic::Ordering::Relaxed) {
+                    return Err(StageError::new(ErrorClass::Cancelled, "interrupted"));
+                }
+                let (_, white, target, ids) = view_images
+                    .iter()
+                    .find(|(v, ..)| *v == job.view)
+                    .ok_or_else(|| {
+                        StageError::internal(format!("view {} was not loaded", job.view))
+                    })?;
+                let reference_mask = part_mask(ids, job.mask_id);
+                let rendered = reference_mask.pixels().filter(|p| p.0[0] > 127).count() as u64;
+                if rendered < params.min_pixels {
+                    return Ok(None);
+                }
+                let request = MatchRequest {
+                    reference_image: white.clone(),
+                    reference_mask,
+                    target_image: target.clone(),
+                };
+                let mask = backend(job, &request).map_err(|mut e| {
+                    e.message = format!("part `{}` in view {}: {}", job.name, job.view, e.message);
+                    e
+                })?;
+                let matched = mask.pixels().filter(|p| p.0[0] > 127).count() as u64;
+                write_png(
+                    &out_dir.join(mask_file(job.view, job.part)),
+                    &codec::gray_png(&mask),
+                )?;
+                Ok(Some(Segmented {
+                    job: i,
+                    rendered,
+                    matched,
+                }))
+            })
+            .collect();
+        let mut index = Vec::new();
+        for result in results {
+            if let Some(Segmented {
+                job,
+                rendered,
+                matched,
+            }) = result?
+            {
+                let job = &jobs[job];
+                index.push(json!({
+                    "view": job.view,
+                    "part": job.part,
+                    "name": job.name,
+                    "assigned": job.assigned,
+                    "file": mask_file(job.view, job.part),
+                    "rendered_pixels": rendered,
+                    "matched_pixels": matched,
+                }));
+            }
+        }
+        let synthetic = config.is_offline();
+        write_json(
+            &out_dir.join(INDEX),
+            &json!({
+                "backend": config.protocol(),
+                "synthetic": synthetic,
+                "masks": index,
+            }),
+        )?;
+        ctx.note("backend", config.protocol());
+        if synthetic {
+            ctx.note("synthetic", true);
+        }
+        Ok(())
+    }
+}
+
+/// The rendered mask `M_R` of the part with `mask_id` (255 inside).
+fn part_mask(
+    ids: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
+    mask_id: u16,
+) -> image::GrayImage {
+    image::GrayImage::from_fn(ids.width(), ids.height(), |x, y| {
+        image::Luma([if ids.get_pixel(x, y).0[0] == mask_id {
+            255
+        } else {
+            0
+        }])
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::services::loopback::{Fault, decode_b64_png, fake_matcher};
+    use crate::services::synthetic::{
+        ColourJitter, GroundTruth, Misalignment, RoomLighting, ViewTruth,
+    };
+    use crate::stages::references_generate::{fixture, reference_file};
+    use image::{Rgb, RgbImage};
+    use serde_json::Value;
+    use std::collections::BTreeMap;
+    use std::path::{Path, PathBuf};
+    use std::sync::atomic::AtomicBool;
+
+    /// References whose left half is bright (the fake matcher's answer).
+    fn references(dir: &Path) -> PathBuf {
+        let refs = dir.join("references");
+        std::fs::create_dir_all(&refs).unwrap();
+        for view in [8, 11] {
+            RgbImage::from_fn(64, 64, |x, _| {
+                if x < 32 {
+                    Rgb([240, 200, 160])
+                } else {
+                    Rgb([20, 20, 20])
+                }
+            })
+            .save(refs.join(reference_file(view)))
+            .unwrap();
+        }
+        refs
+    }
+
+    fn truth(dir: &Path, misalignment: Misalignment) -> PathBuf {
+        let view = |v| ViewTruth {
+            view: v,
+            lighting: RoomLighting {
+                ambient: [0.1; 3],
+                lights: vec![],
+            },
+            misalignment: misalignment.clone(),
+            colour: ColourJitter { gains: [1.0; 3] },
+        };
+        let truth = GroundTruth {
+            backend: "synthetic".into(),
+            parts: vec![],
+            views: vec![view(8), view(11)],
+        };
+        let path = dir.join("truth.json");
+        std::fs::write(&path, serde_json::to_string(&truth).unwrap()).unwrap();
+        path
+    }
+
+    fn run(
+        table: Value,
+        params: &SegmentParams,
+        with_truth: Option<Misalignment>,
+    ) -> (tempfile::TempDir, Result<(), StageError>) {
+        let dir = tempfile::tempdir().unwrap();
+        let (selection, views) = fixture::views(dir.path());
+        let mut inputs = BTreeMap::from([
+            ("selection".to_string(), selection),
+            ("views".to_string(), views),
+            ("references".to_string(), references(dir.path())),
+        ]);
+        if let Some(m) = with_truth {
+            inputs.insert("truth".into(), truth(dir.path(), m));
+        }
+        let owned = fixture::Owned {
+            item: fixture::item(),
+            handle: fixture::handle("matcher", table),
+            cancel: AtomicBool::new(false),
+            staging: dir.path().join("staging"),
+        };
+        let mut ctx = owned.context(inputs, &[("masks", ArtifactType::Images)]);
+        let result = MasksSegment::run(params, &mut ctx);
+        (dir, result)
+    }
+
+    fn mask(dir: &Path, view: usize, part: usize) -> image::GrayImage {
+        image::open(dir.join("staging/masks").join(mask_file(view, part)))
+            .unwrap()
+            .to_luma8()
+    }
+
+    fn index(dir: &Path) -> Value {
+        serde_json::from_str(
+            &std::fs::read_to_string(dir.join("staging/masks").join(INDEX)).unwrap(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn calls_the_matcher_per_part_and_view_with_the_in_context_example() {
+        let server = fake_matcher();
+        let (dir, result) = run(
+            json!({"protocol": "http", "url": server.url()}),
+            &SegmentParams::default(),
+            None,
+        );
+        result.unwrap();
+        let sent = server.requests_to("/match");
+        assert_eq!(sent.len(), 4, "2 parts x 2 views");
+        for request in &sent {
+            let body = request.json();
+            let example = decode_b64_png(body["reference_mask"].as_str().unwrap()).to_luma8();
+            let white = decode_b64_png(body["reference_image"].as_str().unwrap()).to_rgb8();
+            assert_eq!(white.get_pixel(10, 0).0, [205; 3]);
+            // The example mask is one half of the disk: one part only.
+            let left = example
+                .enumerate_pixels()
+                .filter(|(x, _, p)| p.0[0] == 255 && *x < 32)
+                .count();
+            let right = example
+                .enumerate_pixels()
+                .filter(|(x, _, p)| p.0[0] == 255 && *x >= 32)
+                .count();
+            assert!((left == 0) != (right == 0), "{left} {right}");
+        }
+        // The fake matcher answers the bright half of the reference.
+        let m = mask(dir.path(), 11, 1);
+        assert_eq!(m.get_pixel(5, 5).0, [255]);
+        assert_eq!(m.get_pixel(60, 5).0, [0]);
+        let index = index(dir.path());
+        assert_eq!(index["backend"], "http");
+        assert_eq!(index["synthetic"], false);
+        let masks = index["masks"].as_array().unwrap();
+        assert_eq!(masks.len(), 4);
+        let assigned: Vec<(u64, u64)> = masks
+            .iter()
+            .filter(|m| m["assigned"] == true)
+            .map(|m| (m["view"].as_u64().unwrap(), m["part"].as_u64().unwrap()))
+            .collect();
+        assert_eq!(assigned, [(8, 0), (11, 1)]);
+    }
+
+    #[test]
+    fn only_assigned_views_when_asked_and_failures_name_the_part() {
+        let server = fake_matcher();
+        let params = SegmentParams {
+            all_views: false,
+            ..Default::default()
+        };
+        let (_dir, result) = run(
+            json!({"protocol": "http", "url": server.url()}),
+            &params,
+            None,
+        );
+        result.unwrap();
+        assert_eq!(server.requests_to("/match").len(), 2);
+
+        let server = fake_matcher();
+        server.inject([
+            Fault::Cue("wrong-size".into()),
+            Fault::Cue("wrong-size".into()),
+        ]);
+        let (_dir, result) = run(
+            json!({"protocol": "http", "url": server.url()}),
+            &params,
+            None,
+        );
+        let err = result.unwrap_err();
+        assert_eq!(err.class, ErrorClass::Service);
+        assert!(
+            err.message.contains("` in view ")
+                && err.message.contains("`mask` is 65x64, expected 64x64"),
+            "{}",
+            err.message
+        );
+    }
+
+    #[test]
+    fn the_synthetic_matcher_warps_the_rendered_mask_by_the_ground_truth() {
+        let quiet = json!({"protocol": "synthetic", "speckle": 0.0, "holes": 0, "blobs": 0});
+        let (dir, result) = run(
+            quiet.clone(),
+            &SegmentParams::default(),
+            Some(Misalignment::identity()),
+        );
+        result.unwrap();
+        // No warp, no noise: the answer is M_R itself (the left half-disk for part 0).
+        let clean = mask(dir.path(), 8, 0);
+        for (x, y, p) in clean.enumerate_pixels() {
+            let inside = (x as f64 - 32.0).powi(2) + (y as f64 - 32.0).powi(2) < 400.0 && x < 32;
+            assert_eq!(p.0[0] == 255, inside, "({x}, {y})");
+        }
+        assert_eq!(index(dir.path())["synthetic"], true);
+
+        let shift = Misalignment {
+            shift: [4.0 / 64.0, 0.0],
+            ..Misalignment::identity()
+        };
+        let (dir, result) = run(quiet, &SegmentParams::default(), Some(shift));
+        result.unwrap();
+        let m = mask(dir.path(), 8, 0);
+        // Content moves left by 4 pixels.
+        assert_eq!(m.get_pixel(27, 32).0, [255]);
+        assert_eq!(m.get_pixel(29, 32).0, [0]);
+
+        let (dir, result) = run(
+            json!({"protocol": "synthetic"}),
+            &SegmentParams::default(),
+            Some(Misalignment::identity()),
+        );
+        result.unwrap();
+        let noisy = mask(dir.path(), 8, 0);
+        let differs = noisy
+            .pixels()
+            .zip(m.pixels())
+            .filter(|(a, b)| a != b)
+            .count();
+        assert!(differs > 0);
+    }
+
+    #[test]
+    fn the_synthetic_matcher_without_ground_truth_is_a_clear_error() {
+        let (_dir, result) = run(
+            json!({"protocol": "synthetic"}),
+            &SegmentParams::default(),
+            None,
+        );
+        let err = result.unwrap_err();
+        assert_eq!(err.class, ErrorClass::Input);
+        assert!(
+            err.message.contains("wire `truth = \"references.truth\"`"),
+            "{}",
+            err.message
+        );
+    }
+}
