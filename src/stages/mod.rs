@@ -5,6 +5,7 @@
 //! stage table are generated from this list.
 
 pub mod command;
+pub mod library_exemplars;
 pub mod masks_segment;
 pub mod references_generate;
 
@@ -18,6 +19,7 @@ pub fn registry() -> &'static Registry {
     REGISTRY.get_or_init(|| {
         Registry::new(vec![
             Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
             Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
             Box::new(Kind::<masks_segment::MasksSegment>::new()),
         ])
