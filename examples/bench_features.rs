@@ -61,12 +61,11 @@ fn main() {
 
     // Matching one 300x200 part against 8 exemplars of 512x512 (3 scales, K = 4).
     let exemplars: Vec<Exemplar> = (0..8)
-        .map(|i| Exemplar {
-            material: format!("m{i}"),
-            category: "wood".into(),
-            image: Planar::from_fn(3, 512, 512, |c, x, y| {
+        .map(|i| {
+            let image = Planar::from_fn(3, 512, 512, |c, x, y| {
                 (((x * (i + 1) + y * (c + 2)) % 17) as f32 / 17.0).min(1.0)
-            }),
+            });
+            Exemplar::new(format!("m{i}"), "wood", image)
         })
         .collect();
     let reference = image::RgbImage::from_fn(512, 512, |x, y| {

@@ -97,15 +97,58 @@ pub enum MatchError {
     Features(#[from] FeatureError),
 }
 
-/// A library material's rendered exemplar (a tileable RGB image in `[0, 1]`).
+/// A library material's rendered exemplar (a tileable RGB image in `[0, 1]`),
+/// with its box-filtered half-size pyramid so that large rectangles are read
+/// from a level near the working resolution instead of being shrunk each time.
 #[derive(Debug, Clone)]
 pub struct Exemplar {
     /// Material name.
     pub material: String,
     /// Its category.
     pub category: String,
-    /// The rendering.
-    pub image: Planar,
+    /// The rendering and its halvings: `levels[0]` is the full image.
+    levels: Vec<Planar>,
+}
+
+impl Exemplar {
+    /// An exemplar and its pyramid (halved while both sides stay even and at least 32).
+    pub fn new(material: impl Into<String>, category: impl Into<String>, image: Planar) -> Self {
+        let mut levels = vec![image];
+        while let Some(last) = levels.last() {
+            let (w, h) = (last.width, last.height);
+            if w % 2 != 0 || h % 2 != 0 || w < 64 || h < 64 {
+                break;
+            }
+            match last.resize(w / 2, h / 2) {
+                Ok(half) => levels.push(half),
+                Err(_) => break,
+            }
+        }
+        Self {
+            material: material.into(),
+            category: category.into(),
+            levels,
+        }
+    }
+
+    /// The full-resolution rendering.
+    pub fn image(&self) -> &Planar {
+        &self.levels[0]
+    }
+
+    /// The coarsest level that still has at least `factor` of the full
+    /// resolution (`factor` <= 1), and its size relative to the full image.
+    fn level_for(&self, factor: f64) -> (&Planar, f64) {
+        let mut best = (&self.levels[0], 1.0);
+        for (i, level) in self.levels.iter().enumerate().skip(1) {
+            let scale = 0.5f64.powi(i as i32);
+            if scale < factor {
+                break;
+            }
+            best = (level, scale);
+        }
+        best
+    }
 }
 
 /// A part prepared for matching: the masked crop, the crop mask and their features.
@@ -237,16 +280,17 @@ fn wrapped_window(image: &Planar, x0: usize, y0: usize, width: usize, height: us
 /// rectangles, and their sum.
 pub fn material_loss(
     query: &Query,
-    exemplar: &Planar,
+    exemplar: &Exemplar,
     extractor: &dyn FeatureExtractor,
     params: &MatchParams,
     seed: u64,
 ) -> Result<(f64, Vec<f64>), MatchError> {
     params.check()?;
-    if exemplar.width == 0 || exemplar.height == 0 || exemplar.channels != 3 {
+    let full = exemplar.image();
+    if full.width == 0 || full.height == 0 || full.channels != 3 {
         return Err(MatchError::Features(FeatureError::Channels {
             expected: 3,
-            found: exemplar.channels,
+            found: full.channels,
         }));
     }
     let (ww, wh) = (query.mask.width, query.mask.height);
@@ -257,11 +301,17 @@ pub fn material_loss(
         // The box's longer side spans `s` exemplar pixels.
         let rw = ((f64::from(query.bbox.width) / long * f64::from(s)).round() as usize).max(1);
         let rh = ((f64::from(query.bbox.height) / long * f64::from(s)).round() as usize).max(1);
+        let (level, f) = exemplar.level_for(ww.max(wh) as f64 / rw.max(rh) as f64);
+        let (lw, lh) = (
+            ((rw as f64 * f).round() as usize).max(1),
+            ((rh as f64 * f).round() as usize).max(1),
+        );
         let mut sum = 0.0;
         for _ in 0..params.rectangles {
-            let x0 = rng.below(exemplar.width as u64) as usize;
-            let y0 = rng.below(exemplar.height as u64) as usize;
-            let rect = wrapped_window(exemplar, x0, y0, rw, rh)
+            let x0 = rng.below(full.width as u64) as f64;
+            let y0 = rng.below(full.height as u64) as f64;
+            let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
+            let rect = wrapped_window(level, lx, ly, lw, lh)
                 .resize(ww, wh)
                 .map_err(|_| MatchError::EmptyMask)?
                 .masked(&query.mask)
@@ -300,7 +350,7 @@ pub fn match_part(
         .par_iter()
         .map(|&(e, rank)| {
             let s = derive_seed(&[&seed.to_le_bytes(), e.material.as_bytes()]);
-            let (raw_loss, scale_losses) = material_loss(query, &e.image, extractor, params, s)?;
+            let (raw_loss, scale_losses) = material_loss(query, e, extractor, params, s)?;
             let best = scale_losses
                 .iter()
                 .enumerate()
@@ -351,11 +401,7 @@ mod tests {
     }
 
     fn library() -> Vec<Exemplar> {
-        let e = |m: &str, c: &str, image| Exemplar {
-            material: m.into(),
-            category: c.into(),
-            image,
-        };
+        let e = |m: &str, c: &str, image| Exemplar::new(m, c, image);
         vec![
             e("fine_stripes", "fabric", stripes(8.0, 0.0, [0.8, 0.3, 0.3])),
             e("coarse_checker", "tiles", checker(32, [0.9, 0.9, 0.8])),
@@ -401,7 +447,7 @@ mod tests {
         };
         let all = categories(&["fabric", "tiles", "wood"]);
         for (i, truth) in lib.iter().enumerate() {
-            let (img, mask) = reference(&truth.image, 256.0);
+            let (img, mask) = reference(truth.image(), 256.0);
             let query = prepare_query(&img, &mask, &builtin, &params).unwrap();
             let result = match_part(
                 &query,
@@ -439,7 +485,7 @@ mod tests {
             scales: vec![256],
             ..MatchParams::default()
         };
-        let (img, mask) = reference(&lib[0].image, 256.0);
+        let (img, mask) = reference(lib[0].image(), 256.0);
         let query = prepare_query(&img, &mask, &builtin, &params).unwrap();
         let result = match_part(
             &query,
@@ -470,6 +516,27 @@ mod tests {
             prepare_query(&img, &empty, &builtin, &params),
             Err(MatchError::EmptyMask)
         ));
+    }
+
+    #[test]
+    fn pyramid_levels_keep_enough_resolution() {
+        let e = Exemplar::new("m", "c", checker(8, [1.0, 0.5, 0.2]));
+        let sizes: Vec<usize> = e.levels.iter().map(|l| l.width).collect();
+        assert_eq!(sizes, [256, 128, 64, 32]);
+        // Halving a tileable checker of 8-pixel cells keeps its mean.
+        let mean =
+            |p: &Planar| p.data.iter().map(|&v| f64::from(v)).sum::<f64>() / p.data.len() as f64;
+        assert!((mean(&e.levels[0]) - mean(&e.levels[3])).abs() < 1e-4);
+        for (factor, want) in [
+            (1.0, 1.0),
+            (0.6, 1.0),
+            (0.5, 0.5),
+            (0.3, 0.5),
+            (0.25, 0.25),
+            (0.01, 0.125),
+        ] {
+            assert_eq!(e.level_for(factor).1, want, "factor {factor}");
+        }
     }
 
     #[test]

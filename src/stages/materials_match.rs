@@ -176,11 +176,7 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
                     StageError::input(format!("cannot read exemplar `{}`: {e}", path.display()))
                 })?
                 .to_rgb8();
-            Ok(Exemplar {
-                material,
-                category,
-                image: Planar::from_rgb(&image),
-            })
+            Ok(Exemplar::new(material, category, Planar::from_rgb(&image)))
         })
         .collect()
 }
