@@ -113,7 +113,7 @@ impl<'w> Session<'w> {
         let store = Store::open(&workflow.cache_dir)?;
         let needs_items = workflow.stages.iter().any(|s| s.scope == Scope::Item);
         let (mut items, problems) = if needs_items {
-            let loaded = dataset::load(&workflow.dataset)?;
+            let loaded = dataset::load(&workflow.dataset, &workflow.cache_dir)?;
             (loaded.items, loaded.problems)
         } else {
             (Vec::new(), Vec::new())
@@ -156,7 +156,8 @@ impl<'w> Session<'w> {
             .map(|(name, spec)| {
                 (
                     name.clone(),
-                    ServiceHandle::new(name.clone(), spec.config.clone()),
+                    ServiceHandle::new(name.clone(), spec.config.clone())
+                        .with_parsed(spec.parsed.clone()),
                 )
             })
             .collect();

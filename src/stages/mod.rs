@@ -5,6 +5,7 @@
 //! stage table are generated from this list.
 
 pub mod command;
+pub mod library_exemplars;
 pub mod masks_align;
 pub mod materials_match;
 
@@ -18,6 +19,7 @@ pub fn registry() -> &'static Registry {
     REGISTRY.get_or_init(|| {
         Registry::new(vec![
             Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
             Box::new(Kind::<masks_align::MasksAlign>::new()),
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
         ])
