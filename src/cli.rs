@@ -125,6 +125,31 @@ pub enum Command {
         #[command(flatten)]
         workflow: WorkflowArgs,
     },
+    /// Write (and with --submit, submit) a Slurm job array: task I runs shard I/N,
+    /// and a dependent job writes the workflow's progress when they are done.
+    Slurm {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Number of array tasks (shards).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        array: u32,
+        #[arg(long, value_name = "P")]
+        partition: Option<String>,
+        /// Time limit per task, e.g. `4:00:00`.
+        #[arg(long, value_name = "T")]
+        time: Option<String>,
+        /// CPUs per task (each task runs as many worker threads).
+        #[arg(long, value_name = "C", value_parser = clap::value_parser!(u32).range(1..))]
+        cpus: Option<u32>,
+        /// Memory per task, e.g. `8G`.
+        #[arg(long, value_name = "M")]
+        mem: Option<String>,
+        /// Submit with `sbatch` and print the job ids.
+        #[arg(long)]
+        submit: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// Remove what no entry needs; with --max-size, least recently used entries
     /// too (never what the latest run of a workflow needs).
     Gc {
@@ -226,6 +251,37 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Stages { json, markdown } => cmd_stages(json, markdown),
         Command::Verify { workflow } => cmd_verify(&workflow),
         Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
+        Command::Slurm {
+            workflow,
+            array,
+            partition,
+            time,
+            cpus,
+            mem,
+            submit,
+            json,
+        } => {
+            let workflow_file = crate::util::absolute(&workflow.workflow);
+            match load(&workflow) {
+                Ok(wf) => crate::slurm::cli(
+                    &wf,
+                    crate::slurm::ArrayRequest {
+                        workflow: workflow_file,
+                        set: workflow.set,
+                        services: workflow.service,
+                        tasks: array as usize,
+                        partition,
+                        time,
+                        cpus: cpus.map(|c| c as usize),
+                        mem,
+                        ..Default::default()
+                    },
+                    submit,
+                    json,
+                ),
+                Err(code) => code,
+            }
+        }
     };
     Ok(code)
 }

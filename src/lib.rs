@@ -28,6 +28,7 @@ pub mod material;
 pub mod optim;
 pub mod render;
 pub mod services;
+pub mod slurm;
 pub mod stage;
 pub mod stages;
 pub mod util;
