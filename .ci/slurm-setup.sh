@@ -48,7 +48,8 @@ if ! command -v slurmctld >/dev/null || ! command -v slurmd >/dev/null ||
     if [ ! -e "$policy" ]; then
         printf '#!/bin/sh\nexit 101\n' >"$policy" && chmod +x "$policy" && policy_ours=1
     fi
-    { apt-get update -q && apt-get install -y -q --no-install-recommends slurm-wlm munge; } \
+    { timeout 600 apt-get update -q &&
+        timeout 900 apt-get install -y -q --no-install-recommends slurm-wlm munge; } \
         >"$STATE/apt.log" 2>&1
     status=$?
     [ "$policy_ours" = 1 ] && rm -f "$policy"

@@ -3,4 +3,5 @@
 
 mod bad_inputs;
 mod runner;
+mod slurm;
 mod support;
