@@ -5,6 +5,9 @@
 //! stage table are generated from this list.
 
 pub mod command;
+pub mod library_exemplars;
+pub mod masks_align;
+pub mod materials_match;
 
 use std::sync::OnceLock;
 
@@ -14,8 +17,13 @@ use crate::stage::{Kind, Registry};
 pub fn registry() -> &'static Registry {
     static REGISTRY: OnceLock<Registry> = OnceLock::new();
     REGISTRY.get_or_init(|| {
-        Registry::new(vec![Box::new(Kind::<command::Command>::new())])
-            .expect("stage kind names are unique")
+        Registry::new(vec![
+            Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
+            Box::new(Kind::<masks_align::MasksAlign>::new()),
+            Box::new(Kind::<materials_match::MaterialsMatch>::new()),
+        ])
+        .expect("stage kind names are unique")
     })
 }
 
