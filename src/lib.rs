@@ -29,6 +29,7 @@ pub mod optim;
 pub mod render;
 pub mod report;
 pub mod services;
+pub mod slurm;
 pub mod stage;
 pub mod stages;
 pub mod util;

@@ -4,4 +4,5 @@
 mod bad_inputs;
 mod report;
 mod runner;
+mod slurm;
 mod support;
