@@ -557,7 +557,7 @@ const STYLE: &str = "body{font-family:system-ui,sans-serif;margin:2em;color:#222
 table{border-collapse:collapse;margin:.5em 0}td,th{border:1px solid #ddd;padding:3px 8px;text-align:left;vertical-align:top}\
 th{background:#f4f4f4}.item{border-top:2px solid #888;margin-top:2em}.stage{margin:1em 0 1em 1em}\
 .stage h3 small{color:#777;font-weight:normal}.missing p{color:#a00}.gallery{display:flex;flex-wrap:wrap;gap:8px}\
-figure{margin:0;max-width:260px}figure img{max-width:256px;max-height:256px;border:1px solid #ccc;image-rendering:auto}\
+figure{margin:0;max-width:260px}figure img{width:256px;height:auto;border:1px solid #ccc}\
 figcaption{font-size:11px;color:#555;word-break:break-all}pre{white-space:pre-wrap;max-height:300px;overflow:auto;background:#f8f8f8;padding:4px}\
 .badge{font-size:11px;background:#eef;border:1px solid #99c;padding:1px 5px;border-radius:3px;font-weight:normal}\
 .badge.offline{background:#fee;border-color:#c99}nav ul{columns:4}";
