@@ -488,3 +488,160 @@ mod tests {
         );
     }
 }
+
+/// `views.select`'s library output on a real model, then the two stages with
+/// the synthetic backends: a reference per view, a noisy mask per part.
+#[cfg(test)]
+mod synthetic_end_to_end {
+    use super::*;
+    use crate::geometry::view_set::{ViewSelectOptions, select_and_render, selection_json};
+    use crate::geometry::{Bvh, load};
+    use crate::stages::references_generate::{ReferencesGenerate, ReferencesParams, fixture};
+    use std::collections::BTreeMap;
+    use std::path::Path;
+    use std::sync::atomic::AtomicBool;
+
+    fn iou(a: &image::GrayImage, b: &image::GrayImage) -> f64 {
+        let (mut inter, mut union) = (0u64, 0u64);
+        for (p, q) in a.pixels().zip(b.pixels()) {
+            let (x, y) = (p.0[0] > 127, q.0[0] > 127);
+            inter += u64::from(x && y);
+            union += u64::from(x || y);
+        }
+        inter as f64 / union.max(1) as f64
+    }
+
+    #[test]
+    fn every_part_gets_a_reference_and_a_noisy_mask() {
+        let dir = tempfile::tempdir().unwrap();
+        let model = crate::geometry::mesh::test_data::sweethome3d_dir()
+            .join("chairWithCushion/chairWithCushion.obj");
+        let (mesh, _) = load(&model, &Default::default()).unwrap();
+        let mesh_path = dir.path().join("mesh.bin");
+        crate::geometry::meshfile::write_mesh_file(&mesh, &mesh_path).unwrap();
+        let mut options = ViewSelectOptions::default();
+        options.grid.resolution = 128;
+        options.threshold = 50;
+        options.white.samples = 4;
+        let set = select_and_render(&mesh, &Bvh::new(&mesh), &options).unwrap();
+        let selection = dir.path().join("selection.json");
+        std::fs::write(
+            &selection,
+            selection_json(&mesh, &set, &options).to_string(),
+        )
+        .unwrap();
+        let views = dir.path().join("views");
+        std::fs::create_dir_all(&views).unwrap();
+        for r in &set.rendered {
+            let v = r.view.index;
+            for (kind, png) in [
+                ("mask", &r.mask_png),
+                ("normal", &r.normal_png),
+                ("white", &r.white_png),
+                ("depth", &r.depth_png),
+            ] {
+                std::fs::write(views.join(format!("view-{v:02}_{kind}.png")), png).unwrap();
+            }
+        }
+
+        let synthetic = serde_json::json!({"protocol": "synthetic"});
+        let run_references = |staging: &Path| {
+            let owned = fixture::Owned {
+                item: fixture::item(),
+                handle: fixture::handle("diffusion", synthetic.clone()),
+                cancel: AtomicBool::new(false),
+                staging: staging.to_path_buf(),
+            };
+            let inputs = BTreeMap::from([
+                ("selection".to_string(), selection.clone()),
+                ("views".to_string(), views.clone()),
+                ("mesh".to_string(), mesh_path.clone()),
+            ]);
+            let mut ctx = owned.context(
+                inputs,
+                &[
+                    ("references", ArtifactType::Images),
+                    ("truth", ArtifactType::Json),
+                ],
+            );
+            ReferencesGenerate::run(&ReferencesParams::default(), &mut ctx).unwrap();
+            assert_eq!(ctx.notes.get("synthetic"), Some(&serde_json::json!(true)));
+        };
+        let first = dir.path().join("first");
+        run_references(&first);
+        let again = dir.path().join("again");
+        run_references(&again);
+        let truth_text = std::fs::read_to_string(first.join("truth")).unwrap();
+        assert_eq!(
+            truth_text,
+            std::fs::read_to_string(again.join("truth")).unwrap(),
+            "reproducible"
+        );
+        let truth: synthetic::GroundTruth = serde_json::from_str(&truth_text).unwrap();
+        assert_eq!(truth.parts.len(), mesh.parts.len());
+        assert_eq!(truth.views.len(), set.rendered.len());
+        for r in &set.rendered {
+            let file = crate::stages::references_generate::reference_file(r.view.index);
+            let a = std::fs::read(first.join("references").join(&file)).unwrap();
+            assert_eq!(
+                a,
+                std::fs::read(again.join("references").join(&file)).unwrap()
+            );
+            assert_eq!(
+                image::load_from_memory(&a).unwrap().to_rgb8().dimensions(),
+                (128, 128)
+            );
+        }
+
+        let owned = fixture::Owned {
+            item: fixture::item(),
+            handle: fixture::handle("matcher", synthetic.clone()),
+            cancel: AtomicBool::new(false),
+            staging: dir.path().join("segment"),
+        };
+        let inputs = BTreeMap::from([
+            ("selection".to_string(), selection.clone()),
+            ("views".to_string(), views.clone()),
+            ("references".to_string(), first.join("references")),
+            ("truth".to_string(), first.join("truth")),
+        ]);
+        let mut ctx = owned.context(inputs, &[("masks", ArtifactType::Images)]);
+        MasksSegment::run(&SegmentParams::default(), &mut ctx).unwrap();
+        let index: serde_json::Value = serde_json::from_str(
+            &std::fs::read_to_string(dir.path().join("segment/masks").join(INDEX)).unwrap(),
+        )
+        .unwrap();
+        let masks = index["masks"].as_array().unwrap();
+        for (p, part) in mesh.parts.iter().enumerate() {
+            let assigned = masks
+                .iter()
+                .find(|m| m["part"] == p && m["assigned"] == true)
+                .unwrap_or_else(|| panic!("part `{}` has no mask in its view", part.name));
+            let view = assigned["view"].as_u64().unwrap() as usize;
+            let noisy = image::open(dir.path().join("segment/masks").join(mask_file(view, p)))
+                .unwrap()
+                .to_luma8();
+            // The clean answer: the rendered mask warped by the view's recorded misalignment.
+            let ids = image::open(views.join(format!("view-{view:02}_mask.png")))
+                .unwrap()
+                .to_luma16();
+            let rendered = part_mask(&ids, p as u16 + 1);
+            let warp = &truth
+                .views
+                .iter()
+                .find(|v| v.view == view)
+                .unwrap()
+                .misalignment;
+            let clean = warp.warp_mask(&rendered);
+            let score = iou(&noisy, &clean);
+            // Parts of a few pixels drown in any noise; judge the others.
+            if rendered.pixels().filter(|p| p.0[0] > 0).count() >= 200 {
+                assert!(
+                    score > 0.6 && score < 1.0,
+                    "part `{}`: iou {score}",
+                    part.name
+                );
+            }
+        }
+    }
+}

@@ -20,7 +20,7 @@ use serde_json::{Value, json};
 use crate::services::config::BackendConfig;
 use crate::services::{DiffusionRequest, ServiceConfig, ServiceError, codec, synthetic};
 use crate::stage::{ArtifactType, ErrorClass, Port, StageContext, StageError, StageKind};
-use crate::util::derive_seed;
+use crate::util::{Rng, derive_seed};
 
 /// The `references.generate` stage kind.
 pub struct ReferencesGenerate;
@@ -112,20 +112,12 @@ impl StageKind for ReferencesGenerate {
         })?;
         let prompt = format!("{prompt}{}", params.positive_suffix);
         let out_dir = ctx.output("references")?;
-        let seed_of = |view: usize| {
-            derive_seed(&[
-                &ctx.seed.to_le_bytes(),
-                item.id.as_bytes(),
-                b"references",
-                &(view as u64).to_le_bytes(),
-            ])
-        };
         let truth = match &config.backend {
-            BackendConfig::Synthetic(_) => {
-                return Err(StageError::new(
-                    ErrorClass::Service,
-                    "the `synthetic` diffusion backend is not built into this version yet",
-                ));
+            BackendConfig::Synthetic(synthetic_config) => {
+                let truth = synthesize(ctx, &views, synthetic_config, &out_dir, &prompt, params)?;
+                serde_json::to_value(truth).map_err(|e| {
+                    StageError::internal(format!("cannot encode the ground truth: {e}"))
+                })?
             }
             _ => {
                 let backend = crate::services::connect_diffusion(&config).map_err(service_error)?;
@@ -136,7 +128,7 @@ impl StageKind for ReferencesGenerate {
                     let request = DiffusionRequest {
                         prompt: prompt.clone(),
                         negative_prompt: params.negative_prompt.clone(),
-                        seed: seed_of(view.index),
+                        seed: seed_of(ctx, view.index),
                         normal: views.image(view.index, ViewImage::Normal)?.to_rgb8(),
                         depth: if params.depth {
                             Some(views.image(view.index, ViewImage::Depth)?.to_luma8())
@@ -174,8 +166,113 @@ impl StageKind for ReferencesGenerate {
         };
         write_json(&ctx.output("truth")?, &truth)?;
         ctx.note("backend", config.protocol());
+        if config.is_offline() {
+            ctx.note("synthetic", true);
+        }
         Ok(())
     }
+}
+
+/// The seed of view `view` of the item: every view and item draws its own stream.
+fn seed_of(ctx: &StageContext<'_>, view: usize) -> u64 {
+    derive_seed(&[
+        &ctx.seed.to_le_bytes(),
+        ctx.item_id().as_bytes(),
+        b"references",
+        &(view as u64).to_le_bytes(),
+    ])
+}
+
+/// The `synthetic` backend: renders every selected view with hidden
+/// materials and writes the references; returns the ground truth.
+fn synthesize(
+    ctx: &StageContext<'_>,
+    views: &SelectedViews,
+    config: &crate::services::config::SyntheticConfig,
+    out_dir: &Path,
+    prompt: &str,
+    params: &ReferencesParams,
+) -> Result<synthetic::GroundTruth, StageError> {
+    use crate::geometry::{Bvh, Camera};
+    use synthetic::diffusion;
+
+    let item = ctx.item()?;
+    let mesh_path = ctx.input_opt("mesh").ok_or_else(|| {
+        StageError::input(format!(
+            "item `{}`: the synthetic diffusion backend renders the mesh; wire `mesh = \"load.mesh\"`",
+            item.id
+        ))
+    })?;
+    let mesh = crate::geometry::meshfile::read_mesh_file(mesh_path)
+        .map_err(|e| StageError::input(format!("item `{}`: {e}", item.id)))?;
+    let mut library = crate::material::library::Library::embedded()
+        .map_err(|e| StageError::internal(format!("the embedded material library: {e}")))?;
+    for dir in ctx.material_dirs {
+        library = crate::material::library::Library::with_user_dir_onto(library, dir)
+            .map_err(|e| StageError::input(e.to_string()))?;
+    }
+    tracing::info!(item = %item.id, "references from the synthetic backend (offline renders, not a diffusion model)");
+    let bvh = Bvh::new(&mesh);
+    let mut rng = Rng::new(derive_seed(&[
+        &ctx.seed.to_le_bytes(),
+        item.id.as_bytes(),
+        b"references",
+        b"materials",
+    ]));
+    let materials = diffusion::choose_materials(
+        &mesh,
+        &library,
+        item.fields
+            .get("part_categories")
+            .and_then(Value::as_object),
+        &mut rng,
+    )
+    .map_err(|e| StageError::input(format!("item `{}`: {e}", item.id)))?;
+    let mut index = Vec::new();
+    let mut truths = Vec::new();
+    for view in &views.views {
+        ctx.check_cancelled()?;
+        let camera = Camera {
+            eye: view.eye.into(),
+            target: view.target.into(),
+            up: view.up.into(),
+            fov_y_deg: view.fov,
+            width: view.width,
+            height: view.height,
+        };
+        let seed = seed_of(ctx, view.index);
+        let (image, truth) = diffusion::generate(
+            &mesh,
+            &bvh,
+            &materials,
+            &camera,
+            view.index,
+            config,
+            &mut Rng::new(seed),
+        );
+        let file = reference_file(view.index);
+        write_png(&out_dir.join(&file), &codec::rgb_png(&image))?;
+        index.push(
+            json!({ "view": view.index, "file": file, "front": index.is_empty(), "seed": seed }),
+        );
+        truths.push(truth);
+    }
+    write_json(
+        &out_dir.join(INDEX),
+        &json!({
+            "backend": synthetic::LABEL,
+            "synthetic": true,
+            "note": "synthetic references: renders with hidden library materials, not a diffusion model",
+            "prompt": prompt,
+            "negative_prompt": params.negative_prompt,
+            "views": index,
+        }),
+    )?;
+    Ok(synthetic::GroundTruth {
+        backend: synthetic::LABEL.into(),
+        parts: materials.into_iter().map(|m| m.truth).collect(),
+        views: truths,
+    })
 }
 
 /// The parsed table of the stage's service.
@@ -255,6 +352,17 @@ impl ViewImage {
 #[derive(Debug, Clone, Deserialize)]
 pub(crate) struct SelectedView {
     pub index: usize,
+    pub eye: [f32; 3],
+    pub target: [f32; 3],
+    #[serde(default = "y_up")]
+    pub up: [f32; 3],
+    pub fov: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+fn y_up() -> [f32; 3] {
+    [0.0, 1.0, 0.0]
 }
 
 /// One part of the `selection` document.

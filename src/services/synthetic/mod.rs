@@ -10,6 +10,7 @@
 //! reproducible; everything drawn is recorded in a [`GroundTruth`] that only
 //! evaluation (and the synthetic matcher) reads.
 
+pub mod diffusion;
 pub mod lighting;
 pub mod noise;
 pub mod warp;

@@ -4,7 +4,8 @@
 //! Masks"): isolated wrong pixels, holes where the part has texture or
 //! shadow, and spurious regions on neighbouring parts. [`corrupt`] adds the
 //! three to a clean mask: holes cut inside it, blobs added next to it, then
-//! speckle over the whole image.
+//! speckle around it (its bounding box grown by a quarter on each side), so
+//! the noise scales with the part instead of drowning a small one.
 
 use image::{GrayImage, Luma};
 use serde::{Deserialize, Serialize};
@@ -64,13 +65,36 @@ pub fn corrupt(clean: &GrayImage, noise: &MaskNoise, rng: &mut Rng) -> GrayImage
         paint_disk(&mut mask, cx, cy, r, 255);
     }
     if noise.speckle > 0.0 {
-        for p in mask.pixels_mut() {
-            if rng.next_f64() < noise.speckle {
-                p.0[0] = 255 - p.0[0];
+        let (x0, y0, x1, y1) = speckle_region(&inside, clean.width(), clean.height());
+        for y in y0..y1 {
+            for x in x0..x1 {
+                if rng.next_f64() < noise.speckle {
+                    let p = mask.get_pixel_mut(x, y);
+                    p.0[0] = 255 - p.0[0];
+                }
             }
         }
     }
     mask
+}
+
+/// The part's bounding box grown by a quarter of its size on each side
+/// (the whole image for an empty part), as `x0, y0, x1, y1` (exclusive).
+fn speckle_region(inside: &[(u32, u32)], width: u32, height: u32) -> (u32, u32, u32, u32) {
+    if inside.is_empty() {
+        return (0, 0, width, height);
+    }
+    let (mut x0, mut y0, mut x1, mut y1) = (u32::MAX, u32::MAX, 0, 0);
+    for &(x, y) in inside {
+        (x0, y0, x1, y1) = (x0.min(x), y0.min(y), x1.max(x + 1), y1.max(y + 1));
+    }
+    let (mx, my) = ((x1 - x0).div_ceil(4), (y1 - y0).div_ceil(4));
+    (
+        x0.saturating_sub(mx),
+        y0.saturating_sub(my),
+        (x1 + mx).min(width),
+        (y1 + my).min(height),
+    )
 }
 
 /// A blob centre outside `clean`: a few radii away from a random pixel of the
@@ -149,7 +173,7 @@ mod tests {
     }
 
     #[test]
-    fn speckle_flips_the_expected_fraction() {
+    fn speckle_flips_the_expected_fraction_around_the_part() {
         let clean = disk(200, 200, 60.0);
         let noisy = corrupt(
             &clean,
@@ -159,13 +183,20 @@ mod tests {
             },
             &mut Rng::new(2),
         );
-        let flipped = clean
-            .pixels()
+        let flipped: Vec<(u32, u32)> = clean
+            .enumerate_pixels()
             .zip(noisy.pixels())
-            .filter(|(a, b)| a != b)
-            .count();
-        // 40000 pixels at p = 0.01: mean 400, standard deviation about 20.
-        assert!((300..500).contains(&flipped), "{flipped}");
+            .filter(|((_, _, a), b)| a != b)
+            .map(|((x, y, _), _)| (x, y))
+            .collect();
+        // The disk spans 120 px; grown by 30 px a side, 180 x 180 px at
+        // p = 0.01 flip 324 on average (standard deviation 18).
+        assert!((250..400).contains(&flipped.len()), "{}", flipped.len());
+        assert!(
+            flipped
+                .iter()
+                .all(|&(x, y)| (10..190).contains(&x) && (10..190).contains(&y))
+        );
     }
 
     #[test]
