@@ -2,5 +2,7 @@
 //! test reads like a transcript of what a user types and sees.
 
 mod bad_inputs;
+mod report;
 mod runner;
+mod slurm;
 mod support;
