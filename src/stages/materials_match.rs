@@ -9,9 +9,9 @@
 //!   as the first of `view_{v}.png`, `view_{v}/reference.png`, `reference_{v}.png`,
 //!   `{v}.png` (any RGB(A) PNG or JPEG, the size of the view's masks);
 //! - `answers` (json): `agent.classify`'s `{"parts": [{"name", "categories"}]}`;
-//! - `exemplars` (images, per run): the rendered library, listed by an
-//!   `index.json` of `{"materials": [{"name", "category", "file"}]}` or laid out
-//!   as `CATEGORY/NAME.png`.
+//! - `exemplars` (images, per run): `library.exemplars`' rendered library,
+//!   listed by its `index.json` (`[{"name", "category", "file"}]`), or laid
+//!   out as `CATEGORY/NAME.png`.
 //!
 //! Output `matches` (json): `{"features", "parts": [{"name", "material",
 //! "category", "loss", "scale", "source", "candidates": [{"material",
@@ -104,9 +104,12 @@ struct PartOut {
     candidates: Vec<CandidateOut>,
 }
 
+/// `library.exemplars` writes a bare array; `{"materials": [...]}` is accepted too.
 #[derive(Debug, Deserialize)]
-struct ExemplarIndex {
-    materials: Vec<ExemplarEntry>,
+#[serde(untagged)]
+enum ExemplarIndex {
+    List(Vec<ExemplarEntry>),
+    Object { materials: Vec<ExemplarEntry> },
 }
 
 #[derive(Debug, Deserialize)]
@@ -125,14 +128,13 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
             .map_err(|e| StageError::input(format!("cannot read `{}`: {e}", index.display())))?;
         let parsed: ExemplarIndex = serde_json::from_str(&text).map_err(|e| {
             StageError::input(format!(
-                "`{}` is not an exemplar index of {{\"materials\": [{{\"name\", \"category\", \"file\"}}]}}: {e}",
+                "`{}` is not an exemplar index (a list of {{\"name\", \"category\", \"file\"}}): {e}",
                 index.display()
             ))
         })?;
+        let (ExemplarIndex::List(list) | ExemplarIndex::Object { materials: list }) = parsed;
         entries.extend(
-            parsed
-                .materials
-                .into_iter()
+            list.into_iter()
                 .map(|m| (m.name, m.category, dir.join(m.file))),
         );
     } else {
@@ -486,6 +488,27 @@ pub(crate) mod tests {
         })
         .save(dir.join("view_0.png"))
         .unwrap();
+    }
+
+    #[test]
+    fn reads_what_library_exemplars_writes() {
+        use super::super::library_exemplars::{LibraryExemplars, LibraryExemplarsParams};
+        let dir = tempfile::tempdir().unwrap();
+        let params = LibraryExemplarsParams {
+            size: 32,
+            categories: vec!["wood".into(), "metal".into()],
+        };
+        run_stage::<LibraryExemplars>(&params, &[], dir.path(), None, None).unwrap();
+        let lib = read_exemplars(&dir.path().join("exemplars")).unwrap();
+        assert!(!lib.is_empty());
+        assert!(
+            lib.iter()
+                .all(|e| ["wood", "metal"].contains(&e.category.as_str()))
+        );
+        assert!(
+            lib.iter()
+                .all(|e| e.image().width == 32 && e.image().channels == 3)
+        );
     }
 
     #[test]

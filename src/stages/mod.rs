@@ -4,6 +4,7 @@
 //! here and add one line to [`registry`]. `texpro-flow stages` and the README's
 //! stage table are generated from this list.
 
+pub mod agent_classify;
 pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
@@ -21,6 +22,7 @@ pub fn registry() -> &'static Registry {
             Box::new(Kind::<command::Command>::new()),
             Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
             Box::new(Kind::<masks_align::MasksAlign>::new()),
+            Box::new(Kind::<agent_classify::AgentClassify>::new()),
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
         ])
         .expect("stage kind names are unique")
