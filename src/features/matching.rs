@@ -15,9 +15,9 @@
 //!
 //! Two readings of the paper are fixed here: the crop is masked like the
 //! rectangles (pixels of other parts in the box would otherwise count against
-//! every material alike, but not equally), and exemplars are treated as
-//! tileable, so rectangles wrap around their edges (library materials are
-//! evaluated on the tileable unit square). Crops are resampled so that their
+//! every material alike, but not equally), and a rectangle larger than the
+//! exemplar wraps around its edges (library materials are evaluated on the
+//! tileable unit square), while one that fits is placed inside it. Crops are resampled so that their
 //! longer side is at most [`DEFAULT_WORK_SIZE`] pixels, which bounds the cost.
 
 use super::{FeatureError, FeatureExtractor, normalised_distance};
@@ -308,8 +308,18 @@ pub fn material_loss(
         );
         let mut sum = 0.0;
         for _ in 0..params.rectangles {
-            let x0 = rng.below(full.width as u64) as f64;
-            let y0 = rng.below(full.height as u64) as f64;
+            // Inside the exemplar when the rectangle fits (the lit render is
+            // not stationary: its highlight and falloff would seam when wrapped);
+            // wrapped over the tileable texture when it does not.
+            let place = |len: usize, size: usize, rng: &mut Rng| {
+                if len <= size {
+                    rng.below((size - len + 1) as u64)
+                } else {
+                    rng.below(size as u64)
+                }
+            };
+            let x0 = place(rw, full.width, &mut rng) as f64;
+            let y0 = place(rh, full.height, &mut rng) as f64;
             let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
             let rect = wrapped_window(level, lx, ly, lw, lh)
                 .resize(ww, wh)

@@ -16,6 +16,7 @@
 //! would add minutes of build time on every machine for one code path.
 
 mod builtin;
+pub mod eval;
 pub mod gram;
 pub mod matching;
 mod net;
