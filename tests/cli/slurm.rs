@@ -488,3 +488,52 @@ fn a_real_slurm_array_completes_every_item_once_and_a_resubmission_runs_nothing(
     assert_only_cached_since(&project, &before);
     assert_each_item_once(&project);
 }
+
+/// Four shards started together all need the per-run `exemplars` stage: one
+/// computes it under its key's lock, the other three wait and read its entry.
+#[test]
+fn a_per_run_stage_is_computed_once_across_concurrent_shards() {
+    let project = Project::new();
+    project.manifest("items.jsonl", 8);
+    project.file(
+        "wf.toml",
+        r#"
+[workflow]
+name = "t"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "items.jsonl"
+
+[stage.exemplars]
+kind = "library.exemplars"
+params = { size = 16, categories = ["bricks"] }
+
+[stage.each]
+kind = "command"
+params = { argv = ["sh", "-c", "echo {item.id} > {output.r}"], outputs = ["r"] }
+"#,
+    );
+    let mut shards: Vec<Child> = (0..TASKS)
+        .map(|i| {
+            project
+                .command(&["run", "wf.toml", "-q", "--shard", &format!("{i}/{TASKS}")])
+                .spawn()
+                .expect("the binary runs")
+        })
+        .collect();
+    wait_all(&mut shards, Duration::from_secs(60));
+    let mut events = Vec::new();
+    for ledger in ledgers(&project) {
+        for line in lines(&ledger) {
+            let event: serde_json::Value = serde_json::from_str(&line).expect("ledger JSON");
+            if event["stage"] == "exemplars" && event["event"] != "started" {
+                events.push(event["event"].as_str().unwrap_or("").to_string());
+            }
+        }
+    }
+    events.sort();
+    assert_eq!(events, ["cached", "cached", "cached", "ran"]);
+}
