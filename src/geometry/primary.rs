@@ -45,7 +45,7 @@ pub fn primary_hits(bvh: &Bvh, camera: &Camera) -> Vec<Option<Hit>> {
     let frame = camera.ray_frame();
     let eye = Vec3A::from(camera.eye);
     let projector = Projector::new(camera);
-    let projected: Vec<Option<Vec2>> = bvh
+    let projected: Vec<Vec2> = bvh
         .positions
         .par_iter()
         .map(|&p| projector.project(p))
@@ -139,10 +139,10 @@ pub fn primary_hits(bvh: &Bvh, camera: &Camera) -> Vec<Option<Hit>> {
 
 /// World points to continuous pixel coordinates (pixel `i` spans `[i, i + 1)`).
 struct Projector {
-    eye: Vec3,
-    right: Vec3,
-    up: Vec3,
-    forward: Vec3,
+    eye: Vec3A,
+    right: Vec3A,
+    up: Vec3A,
+    forward: Vec3A,
     scale: Vec2,
     half: Vec2,
     width: u32,
@@ -157,10 +157,10 @@ impl Projector {
         let half_h = (camera.fov_y_deg.to_radians() * 0.5).tan();
         let half = Vec2::new(half_h * camera.aspect(), half_h);
         Projector {
-            eye: camera.eye,
-            right,
-            up,
-            forward,
+            eye: camera.eye.into(),
+            right: right.into(),
+            up: up.into(),
+            forward: forward.into(),
             scale: Vec2::new(camera.width as f32, camera.height as f32) / (2.0 * half),
             half,
             width: camera.width,
@@ -168,28 +168,26 @@ impl Projector {
         }
     }
 
-    /// The continuous pixel position of `p`, `None` unless it is in front of
-    /// the eye.
-    fn project(&self, p: Vec3) -> Option<Vec2> {
-        let d = p - self.eye;
+    /// The continuous pixel position of `p`; NaN unless it is in front of the
+    /// eye (NaN rather than `Option`: this runs per vertex per view).
+    fn project(&self, p: Vec3) -> Vec2 {
+        let d = Vec3A::from(p) - self.eye;
         let z = d.dot(self.forward);
-        (z > 1e-6 * d.length())
-            .then(|| (Vec2::new(d.dot(self.right), -d.dot(self.up)) / z + self.half) * self.scale)
+        if z > 0.0 && z * z > 1e-12 * d.length_squared() {
+            (Vec2::new(d.dot(self.right), -d.dot(self.up)) * (1.0 / z) + self.half) * self.scale
+        } else {
+            Vec2::NAN
+        }
     }
 
     /// The pixels whose centres a triangle with these projected corners may
     /// cover, padded so rounding in the projection never loses one; `None`
     /// when it cannot be hit (behind the eye, between pixel centres, or off
     /// the image).
-    fn pixel_box(&self, corners: [Option<Vec2>; 3]) -> Option<PixelBox> {
-        let mut lo = Vec2::INFINITY;
-        let mut hi = Vec2::NEG_INFINITY;
-        let mut in_front = 0;
-        for pixel in corners.into_iter().flatten() {
-            in_front += 1;
-            lo = lo.min(pixel);
-            hi = hi.max(pixel);
-        }
+    fn pixel_box(&self, corners: [Vec2; 3]) -> Option<PixelBox> {
+        let in_front = corners.iter().filter(|c| !c.x.is_nan()).count();
+        let lo = corners[0].min(corners[1]).min(corners[2]);
+        let hi = corners[0].max(corners[1]).max(corners[2]);
         let (w, h) = (self.width as i32, self.height as i32);
         let (lo, hi) = match in_front {
             0 => return None,
