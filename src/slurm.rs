@@ -494,8 +494,7 @@ pub fn cli(workflow: &Workflow, mut request: ArrayRequest, submit_now: bool, jso
         scripts.logs.display()
     );
     println!(
-        "{}
-  `{REPORT_SUBCOMMAND}` after the array",
+        "{}\n  `{REPORT_SUBCOMMAND}` after the array",
         scripts.report.display()
     );
     match submitted {
@@ -509,7 +508,7 @@ pub fn cli(workflow: &Workflow, mut request: ArrayRequest, submit_now: bool, jso
             );
         }
         None => println!(
-            "submit with --submit, or:\n  id=$(sbatch --parsable {}) && sbatch --dependency=afterany:$id {} $id",
+            "submit with --submit, or:\n  id=$(sbatch --parsable {}) && id=${{id%%;*}} && sbatch --dependency=afterany:$id {} $id",
             shell_quote(&scripts.array.to_string_lossy()),
             shell_quote(&scripts.report.to_string_lossy())
         ),
