@@ -21,7 +21,7 @@ rm -f "$STATE/why"
 
 fail() {
     echo "slurm-setup: $*" >&2
-    echo "$*" >"$STATE/why"
+    echo "$*" 2>/dev/null >"$STATE/why"
     exit 1
 }
 
