@@ -19,11 +19,9 @@ use std::process::Command;
 
 use crate::workflow::Workflow;
 
-/// What `status`-like subcommand the report job runs.
-///
-/// SWITCH TO REPORT: set this to `"report"` once `texpro-flow report WF` exists;
-/// nothing else needs to change (the report file is named after it).
-pub const REPORT_SUBCOMMAND: &str = "status";
+/// The subcommand the final, dependent job runs: the workflow's HTML report
+/// (its stdout, the page's path, goes to a file named after it).
+pub const REPORT_SUBCOMMAND: &str = "report";
 
 /// The folder under the cache that holds the scripts, logs and reports.
 pub const SLURM_DIR: &str = "slurm";

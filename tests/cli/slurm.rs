@@ -310,7 +310,7 @@ fn submit_queues_the_array_then_a_report_after_it() {
     assert_eq!(json["report_job"], "102");
     let array = json["array_script"].as_str().unwrap();
     let report_script = json["report_script"].as_str().unwrap();
-    let report = project.path("cache/slurm/t-status-101.txt");
+    let report = project.path("cache/slurm/t-report-101.txt");
     assert_eq!(json["report"].as_str(), report.to_str());
     assert_eq!(
         lines(&project.path("bin/calls")),
@@ -329,10 +329,14 @@ fn submit_queues_the_array_then_a_report_after_it() {
         .output()
         .unwrap();
     assert!(status.status.success(), "{status:?}");
-    let written = std::fs::read_to_string(&report).expect("the report file");
-    let direct = project.run(&["status", "wf.toml"]).success().stdout();
-    assert_eq!(written, direct);
-    assert!(written.contains("4 run(s) recorded"), "{written}");
+    let written = std::fs::read_to_string(&report).expect("the report job's output");
+    assert!(written.contains("index.html (40 items"), "{written}");
+    let page =
+        std::fs::read_to_string(project.path("out/report/index.html")).expect("the HTML report");
+    assert!(
+        page.contains("<th>runs recorded</th><td>4</td>"),
+        "the report sees all four shards' ledgers"
+    );
     assert_each_item_once(&project);
 }
 
