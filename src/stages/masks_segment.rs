@@ -41,7 +41,7 @@ pub const INDEX: &str = "masks.json";
 
 /// The file name of the mask of part `part` in view `view`.
 pub fn mask_file(view: usize, part: usize) -> String {
-    format!("view-{view:02}_part-{part:02}.png")
+    format!("view_{view}/part_{part:03}.png")
 }
 
 /// What answers one call: a matcher service or the synthetic stand-in.
@@ -197,10 +197,13 @@ impl StageKind for MasksSegment {
                     e
                 })?;
                 let matched = mask.pixels().filter(|p| p.0[0] > 127).count() as u64;
-                write_png(
-                    &out_dir.join(mask_file(job.view, job.part)),
-                    &codec::gray_png(&mask),
-                )?;
+                let path = out_dir.join(mask_file(job.view, job.part));
+                if let Some(parent) = path.parent() {
+                    std::fs::create_dir_all(parent).map_err(|e| {
+                        StageError::io(format!("cannot create `{}`: {e}", parent.display()))
+                    })?;
+                }
+                write_png(&path, &codec::gray_png(&mask))?;
                 Ok(Some(Segmented {
                     job: i,
                     rendered,
@@ -540,7 +543,9 @@ mod synthetic_end_to_end {
                 ("white", &r.white_png),
                 ("depth", &r.depth_png),
             ] {
-                std::fs::write(views.join(format!("view-{v:02}_{kind}.png")), png).unwrap();
+                let dir = views.join(format!("view_{v}"));
+                std::fs::create_dir_all(&dir).unwrap();
+                std::fs::write(dir.join(format!("{kind}.png")), png).unwrap();
             }
         }
 
@@ -622,7 +627,7 @@ mod synthetic_end_to_end {
                 .unwrap()
                 .to_luma8();
             // The clean answer: the rendered mask warped by the view's recorded misalignment.
-            let ids = image::open(views.join(format!("view-{view:02}_mask.png")))
+            let ids = image::open(views.join(format!("view_{view}/mask.png")))
                 .unwrap()
                 .to_luma16();
             let rendered = part_mask(&ids, p as u16 + 1);

@@ -310,7 +310,7 @@ impl Context for StageError {
 
 /// The file name of view `index`'s reference.
 pub(crate) fn reference_file(index: usize) -> String {
-    format!("view-{index:02}.png")
+    format!("view_{index}.png")
 }
 
 pub(crate) fn write_png(path: &Path, png: &[u8]) -> Result<(), StageError> {
@@ -414,15 +414,38 @@ impl SelectedViews {
         })
     }
 
-    /// The path of one image of view `index`.
-    pub fn path(&self, index: usize, kind: ViewImage) -> PathBuf {
-        self.dir
-            .join(format!("view-{index:02}_{}.png", kind.name()))
+    /// The path of one image of view `index`: the first that exists of the
+    /// layouts in use (`view_{v}/{kind}.png`, `view_{v}_{kind}.png`,
+    /// `{v}/{kind}.png`, `{v}_{kind}.png`, `{kind}_{v}.png`, the view number
+    /// also zero-padded to two digits).
+    pub fn path(&self, index: usize, kind: ViewImage) -> Result<PathBuf, StageError> {
+        let k = kind.name();
+        let mut candidates = Vec::new();
+        for v in [index.to_string(), format!("{index:02}")] {
+            candidates.extend([
+                format!("view_{v}/{k}.png"),
+                format!("view_{v}_{k}.png"),
+                format!("{v}/{k}.png"),
+                format!("{v}_{k}.png"),
+                format!("{k}_{v}.png"),
+            ]);
+        }
+        candidates
+            .iter()
+            .map(|c| self.dir.join(c))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                StageError::input(format!(
+                    "`{}` has no {k} image of view {index} (looked for `{}`)",
+                    self.dir.display(),
+                    candidates[..5].join("`, `")
+                ))
+            })
     }
 
     /// One image of view `index`, decoded.
     pub fn image(&self, index: usize, kind: ViewImage) -> Result<DynamicImage, StageError> {
-        let path = self.path(index, kind);
+        let path = self.path(index, kind)?;
         let bytes = std::fs::read(&path)
             .map_err(|e| StageError::io(format!("cannot read `{}`: {e}", path.display())))?;
         image::load_from_memory(&bytes)
@@ -509,7 +532,7 @@ pub(crate) mod fixture {
             });
             let white = RgbImage::from_fn(64, 64, |x, _| Rgb([200 + (x / 2) as u8; 3]));
             let depth = image::GrayImage::from_fn(64, 64, |x, _| Luma([x as u8]));
-            let path = |kind: &str| images.join(format!("view-{view:02}_{kind}.png"));
+            let path = |kind: &str| images.join(format!("view_{view}_{kind}.png"));
             ids.save(path("mask")).unwrap();
             normal.save(path("normal")).unwrap();
             white.save(path("white")).unwrap();
@@ -636,7 +659,7 @@ mod tests {
         assert_eq!(normal.get_pixel(0, 0).0[2], 255 - 11);
         // The reference unit carries the front reference as generated.
         let staging = dir.path().join("staging");
-        let front_png = image::open(staging.join("references").join("view-08.png"))
+        let front_png = image::open(staging.join("references").join("view_8.png"))
             .unwrap()
             .to_rgb8();
         assert_eq!(
