@@ -2,5 +2,6 @@
 //! test reads like a transcript of what a user types and sees.
 
 mod bad_inputs;
+mod export;
 mod runner;
 mod support;

@@ -1,0 +1,160 @@
+//! The exported model as other tools see it: the Khronos glTF validator finds
+//! no errors in `model.gltf` and `model.glb`, and `texpro-flow materials
+//! render graphs/<part>.toml` gives back the exported maps.
+
+use std::path::{Path, PathBuf};
+use std::process::Command;
+
+use texpro_flow::export::fitted::FittedModel;
+use texpro_flow::export::{ExportOptions, ExportReport, Formats, export_model};
+use texpro_flow::geometry::{LoadOptions, load};
+use texpro_flow::material::library::Library;
+
+use crate::support::BIN;
+
+/// `shared/data/sweethome3d/blendswap-cc-0` (or under `TEXPRO_TEST_DATA`).
+fn sweethome3d() -> PathBuf {
+    let relative = "sweethome3d/blendswap-cc-0";
+    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
+        return PathBuf::from(dir).join(relative);
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .map(|a| a.join("shared/data").join(relative))
+        .find(|p| p.is_dir())
+        .expect("test data `shared/data/sweethome3d` not found; set TEXPRO_TEST_DATA")
+}
+
+/// Exports the Sweet Home 3D table (wood top, metal feet) at `size`.
+fn export_table(dir: &Path, size: usize) -> ExportReport {
+    let (mesh, _) = load(
+        &sweethome3d().join("table/table.obj"),
+        &LoadOptions::default(),
+    )
+    .unwrap();
+    let lib = Library::embedded().unwrap();
+    let fitted = dir.join("fitted");
+    std::fs::create_dir_all(fitted.join("graphs")).unwrap();
+    let mut parts = Vec::new();
+    for (part, material, scale) in [
+        ("TableTop", "walnut", 2.0),
+        ("TableFeet", "brushed_steel", 1.0),
+    ] {
+        let file = format!("graphs/{part}.toml");
+        std::fs::write(
+            fitted.join(&file),
+            lib.get(material).unwrap().graph.to_toml(),
+        )
+        .unwrap();
+        parts.push(serde_json::json!({"name": part, "material": material, "graph": file, "uv_scale": scale}));
+    }
+    std::fs::write(
+        fitted.join("fitted.json"),
+        serde_json::json!({ "parts": parts }).to_string(),
+    )
+    .unwrap();
+    let model = FittedModel::read(&fitted).unwrap();
+    let options = ExportOptions {
+        size,
+        formats: Formats::parse(&["gltf", "glb", "obj"]).unwrap(),
+        name: "table".into(),
+    };
+    export_model(&mesh, &model, &options, &dir.join("out")).unwrap()
+}
+
+#[test]
+fn rendering_an_exported_graph_gives_the_exported_maps() {
+    let dir = tempfile::tempdir().unwrap();
+    let size = 40;
+    let report = export_table(dir.path(), size);
+    let out = dir.path().join("out");
+    for part in &report.parts {
+        let rendered = dir.path().join("render").join(&part.stem);
+        let run = Command::new(BIN)
+            .args([
+                "materials",
+                "render",
+                &part.graph_file,
+                "--size",
+                "40",
+                "--out",
+            ])
+            .arg(&rendered)
+            .current_dir(&out)
+            .output()
+            .unwrap();
+        assert!(
+            run.status.success(),
+            "materials render {}: {}",
+            part.graph_file,
+            String::from_utf8_lossy(&run.stderr)
+        );
+        for map in ["basecolor", "normal", "roughness", "metallic"] {
+            let exported = image::open(out.join(format!("maps/{}_{map}.png", part.stem))).unwrap();
+            let again = image::open(rendered.join(format!("{map}.png"))).unwrap();
+            assert_eq!((exported.width(), exported.height()), (40, 40));
+            assert_eq!(exported, again, "{} {map}", part.name);
+        }
+    }
+}
+
+/// The validator package folder, if it is installed where CI or a developer
+/// puts it: `TEXPRO_GLTF_VALIDATOR`, `target/gltf-validator` or `/tmp/gltf-validator`.
+fn validator_package() -> Option<PathBuf> {
+    let installed = |prefix: PathBuf| prefix.join("node_modules/gltf-validator");
+    std::env::var_os("TEXPRO_GLTF_VALIDATOR")
+        .map(PathBuf::from)
+        .into_iter()
+        .chain([
+            installed(Path::new(env!("CARGO_MANIFEST_DIR")).join("target/gltf-validator")),
+            installed(PathBuf::from("/tmp/gltf-validator")),
+        ])
+        .find(|p| p.join("package.json").is_file())
+}
+
+#[test]
+fn the_khronos_validator_finds_no_errors() {
+    let required = std::env::var_os("TEXPRO_REQUIRE_GLTF_VALIDATOR").is_some();
+    let node = Command::new("node").arg("--version").output();
+    let package = validator_package();
+    let (Ok(node), Some(package)) = (node, package) else {
+        assert!(
+            !required,
+            "TEXPRO_REQUIRE_GLTF_VALIDATOR is set but node or the gltf-validator package is missing"
+        );
+        eprintln!(
+            "\n!!! SKIPPED the_khronos_validator_finds_no_errors: node or the gltf-validator package is missing.\n\
+             !!! Install it with `npm install --prefix target/gltf-validator gltf-validator` (as .ci/run does).\n"
+        );
+        return;
+    };
+    assert!(node.status.success(), "`node --version` failed");
+    let dir = tempfile::tempdir().unwrap();
+    export_table(dir.path(), 32);
+    let out = dir.path().join("out");
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cli/gltf_validate.mjs");
+    let result = Command::new("node")
+        .arg(&script)
+        .arg(&package)
+        .arg(out.join("model.gltf"))
+        .arg(out.join("model.glb"))
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&result.stdout);
+    let reports: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap_or_else(|e| panic!("{e}: {l}")))
+        .collect();
+    assert_eq!(
+        reports.len(),
+        2,
+        "stdout:\n{stdout}\nstderr:\n{}",
+        String::from_utf8_lossy(&result.stderr)
+    );
+    for r in &reports {
+        eprintln!("{r}");
+        assert_eq!(r["errors"], 0, "{r:#}");
+        assert_eq!(r["warnings"], 0, "{r:#}");
+    }
+    assert!(result.status.success());
+}
