@@ -3,6 +3,7 @@
 
 mod bad_inputs;
 mod report;
+mod export;
 mod runner;
 mod slurm;
 mod support;
