@@ -131,6 +131,7 @@ pub(crate) fn find_file(
 /// The part-id mask file of view `v` in a `views` folder.
 pub(crate) fn view_file(dir: &Path, v: usize, name: &str) -> Result<PathBuf, StageError> {
     let candidates = [
+        format!("view-{v:02}_{name}.png"),
         format!("view_{v}/{name}.png"),
         format!("view_{v:02}/{name}.png"),
         format!("{v}/{name}.png"),

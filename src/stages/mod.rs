@@ -10,7 +10,9 @@ pub mod library_exemplars;
 pub mod masks_align;
 pub mod masks_segment;
 pub mod materials_match;
+pub mod mesh_load;
 pub mod references_generate;
+pub mod views_select;
 
 use std::sync::OnceLock;
 
@@ -22,6 +24,8 @@ pub fn registry() -> &'static Registry {
     REGISTRY.get_or_init(|| {
         Registry::new(vec![
             Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<mesh_load::MeshLoad>::new()),
+            Box::new(Kind::<views_select::ViewsSelect>::new()),
             Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
             Box::new(Kind::<masks_align::MasksAlign>::new()),
             Box::new(Kind::<agent_classify::AgentClassify>::new()),

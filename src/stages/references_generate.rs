@@ -420,7 +420,9 @@ impl SelectedViews {
     /// also zero-padded to two digits).
     pub fn path(&self, index: usize, kind: ViewImage) -> Result<PathBuf, StageError> {
         let k = kind.name();
-        let mut candidates = Vec::new();
+        // `views.select` writes `view-NN_{kind}.png`; the others are layouts
+        // of hand-made folders.
+        let mut candidates = vec![format!("view-{index:02}_{k}.png")];
         for v in [index.to_string(), format!("{index:02}")] {
             candidates.extend([
                 format!("view_{v}/{k}.png"),
@@ -438,7 +440,7 @@ impl SelectedViews {
                 StageError::input(format!(
                     "`{}` has no {k} image of view {index} (looked for `{}`)",
                     self.dir.display(),
-                    candidates[..5].join("`, `")
+                    candidates[..6].join("`, `")
                 ))
             })
     }

@@ -2,8 +2,8 @@
 //! test reads like a transcript of what a user types and sees.
 
 mod bad_inputs;
-mod report;
 mod export;
+mod report;
 mod runner;
 mod slurm;
 mod support;
