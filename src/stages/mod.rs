@@ -7,9 +7,11 @@
 pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
+pub mod mesh_load;
 pub mod materials_match;
 pub mod masks_segment;
 pub mod references_generate;
+pub mod views_select;
 
 use std::sync::OnceLock;
 
@@ -26,6 +28,8 @@ pub fn registry() -> &'static Registry {
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
             Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
             Box::new(Kind::<masks_segment::MasksSegment>::new()),
+            Box::new(Kind::<mesh_load::MeshLoad>::new()),
+            Box::new(Kind::<views_select::ViewsSelect>::new()),
         ])
         .expect("stage kind names are unique")
     })
