@@ -321,7 +321,11 @@ pub(crate) mod tests {
     #[test]
     fn bad_items_fail_with_an_input_error_naming_them() {
         let dir = tempfile::tempdir().unwrap();
-        std::fs::write(dir.path().join("junk.obj"), "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n").unwrap();
+        std::fs::write(
+            dir.path().join("junk.obj"),
+            "v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 9\n",
+        )
+        .unwrap();
         std::fs::write(
             dir.path().join("flat.obj"),
             "v 0 0 0\nv 1 0 0\nv 2 0 0\nf 1 2 3\n",

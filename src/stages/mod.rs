@@ -7,9 +7,9 @@
 pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
-pub mod mesh_load;
-pub mod materials_match;
 pub mod masks_segment;
+pub mod materials_match;
+pub mod mesh_load;
 pub mod references_generate;
 pub mod views_select;
 
