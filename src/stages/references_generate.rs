@@ -414,13 +414,13 @@ impl SelectedViews {
         })
     }
 
-    /// The path of one image of view `index`: the first that exists of the
-    /// layouts in use (`view_{v}/{kind}.png`, `view_{v}_{kind}.png`,
-    /// `{v}/{kind}.png`, `{v}_{kind}.png`, `{kind}_{v}.png`, the view number
-    /// also zero-padded to two digits).
+    /// The path of one image of view `index`: `views.select` writes
+    /// `view-NN_{kind}.png`; the other layouts in use are accepted too
+    /// (`view_{v}/{kind}.png`, `view_{v}_{kind}.png`, `{v}/{kind}.png`,
+    /// `{v}_{kind}.png`, `{kind}_{v}.png`, `v` plain or zero-padded).
     pub fn path(&self, index: usize, kind: ViewImage) -> Result<PathBuf, StageError> {
         let k = kind.name();
-        let mut candidates = Vec::new();
+        let mut candidates = vec![format!("view-{index:02}_{k}.png")];
         for v in [index.to_string(), format!("{index:02}")] {
             candidates.extend([
                 format!("view_{v}/{k}.png"),
@@ -438,7 +438,7 @@ impl SelectedViews {
                 StageError::input(format!(
                     "`{}` has no {k} image of view {index} (looked for `{}`)",
                     self.dir.display(),
-                    candidates[..5].join("`, `")
+                    candidates[..6].join("`, `")
                 ))
             })
     }
@@ -532,7 +532,7 @@ pub(crate) mod fixture {
             });
             let white = RgbImage::from_fn(64, 64, |x, _| Rgb([200 + (x / 2) as u8; 3]));
             let depth = image::GrayImage::from_fn(64, 64, |x, _| Luma([x as u8]));
-            let path = |kind: &str| images.join(format!("view_{view}_{kind}.png"));
+            let path = |kind: &str| images.join(format!("view-{view:02}_{kind}.png"));
             ids.save(path("mask")).unwrap();
             normal.save(path("normal")).unwrap();
             white.save(path("white")).unwrap();
@@ -709,5 +709,34 @@ mod tests {
             .unwrap();
         assert_eq!(units.len(), 2, "normal + depth on the front view");
         assert_eq!(units[1]["model"], "control_v11f1p_sd15_depth");
+    }
+
+    #[test]
+    fn missing_view_images_and_prompts_are_input_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let (selection, images) = fixture::views(dir.path());
+        std::fs::remove_file(images.join("view-11_normal.png")).unwrap();
+        let views = SelectedViews::read(&selection, &images).unwrap();
+        let err = views.image(11, ViewImage::Normal).unwrap_err();
+        assert_eq!(err.class, ErrorClass::Input);
+        assert!(
+            err.message.contains("no normal image of view 11"),
+            "{}",
+            err.message
+        );
+        assert!(views.image(8, ViewImage::Normal).is_ok());
+
+        let server = fake_a1111();
+        let params = ReferencesParams {
+            prompt_field: "caption".into(),
+            ..Default::default()
+        };
+        let (_dir, result) = run_with(json!({"protocol": "a1111", "url": server.url()}), &params);
+        let err = result.unwrap_err();
+        assert_eq!(
+            err.message,
+            "item `chair` has no `caption` field (the text prompt)"
+        );
+        assert!(server.requests().is_empty());
     }
 }
