@@ -1,3 +1,13 @@
 //! Renderers: the exemplar render, the differentiable scene renderer, relighting.
+//!
+//! The scene renderer of the optimisation is split by when its work happens:
+//! [`scene`] describes the adaptive room and its lights, [`prepare`] casts
+//! every ray once per scene and view, [`texture`] packs a part's maps into a
+//! mip pyramid, and [`shade`] shades and differentiates every iteration.
 
 pub mod exemplar;
+pub mod prepare;
+pub mod scene;
+pub mod scene_renderer;
+pub mod shade;
+pub mod texture;
