@@ -226,6 +226,19 @@ pub enum MaterialsCommand {
 pub enum BenchCommand {
     /// Forward and forward+backward time of the library's largest graph at 512^2 and 2048^2.
     Materials,
+    /// BVH build time and primary-ray throughput (Mrays/s) over the part masks
+    /// of all candidate views; `--export` writes the rays for the Open3D peer
+    /// (`benches/peers/raycast_open3d.py`).
+    Raycast {
+        #[arg(long, value_name = "PATH")]
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 16)]
+        views: u32,
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, value_name = "DIR")]
+        export: Option<PathBuf>,
+    },
 }
 
 fn parse_shard(text: &str) -> Result<(usize, usize), String> {
@@ -904,6 +917,27 @@ fn cmd_materials(dirs: &[PathBuf], command: MaterialsCommand) -> i32 {
 
 fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
     match command {
+        BenchCommand::Raycast {
+            mesh,
+            views,
+            size,
+            export,
+        } => {
+            let mut options = crate::geometry::bench::RaycastBenchOptions::new(mesh);
+            options.views = views;
+            options.size = size;
+            options.export = export;
+            match crate::geometry::bench::raycast(&options) {
+                Ok(report) => {
+                    println!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    EXIT_INVALID
+                }
+            }
+        }
         BenchCommand::Materials => {
             let library = match library(dirs) {
                 Ok(library) => library,
