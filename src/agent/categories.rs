@@ -4,28 +4,8 @@
 use serde::{Deserialize, Serialize};
 
 /// The 19 categories of the paper's library (section 3.4), which our
-/// procedural library covers.
-pub const DEFAULT_CATEGORIES: [&str; 19] = [
-    "asphalt",
-    "bricks",
-    "ceramic",
-    "concrete",
-    "fabric",
-    "ground",
-    "leather",
-    "marble",
-    "metal",
-    "organic",
-    "paper",
-    "parquet",
-    "paving",
-    "plaster",
-    "plastic",
-    "stone",
-    "terracotta",
-    "tiles",
-    "wood",
-];
+/// procedural library covers: one list, kept by the library.
+pub const DEFAULT_CATEGORIES: [&str; 19] = crate::material::library::CATEGORIES;
 
 /// Words a model commonly uses for a category, beyond the category's own name
 /// and its singular or plural. Only targets that are in the configured list apply.
