@@ -481,8 +481,12 @@ fn a_real_slurm_array_completes_every_item_once_and_a_resubmission_runs_nothing(
     assert_each_item_once(&project);
     let written = std::fs::read_to_string(&report).expect("the report job wrote its file");
     assert!(written.contains("index.html (40 items"), "{written}");
-    let page = std::fs::read_to_string(project.path("out/report/index.html")).expect("the HTML report");
-    assert!(page.contains("<th>runs recorded</th><td>4</td>"), "the report sees all four shards' ledgers");
+    let page =
+        std::fs::read_to_string(project.path("out/report/index.html")).expect("the HTML report");
+    assert!(
+        page.contains("<th>runs recorded</th><td>4</td>"),
+        "the report sees all four shards' ledgers"
+    );
     for index in 0..TASKS {
         let log = project.path(&format!("cache/slurm/logs/texpro-t-{array}_{index}.out"));
         assert!(log.exists(), "no task log `{}`", log.display());
