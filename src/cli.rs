@@ -226,6 +226,21 @@ pub enum MaterialsCommand {
 pub enum BenchCommand {
     /// Forward and forward+backward time of the library's largest graph at 512^2 and 2048^2.
     Materials,
+    /// BVH build time and primary-ray throughput over the part masks of all candidate views.
+    Raycast {
+        /// The mesh (OBJ, glTF or GLB).
+        #[arg(long)]
+        mesh: PathBuf,
+        /// Candidate views (two rings of VIEWS / 2).
+        #[arg(long, default_value_t = 16)]
+        views: u32,
+        /// Image width and height.
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        /// Write the mesh, rays and hits here for `benches/peers/raycast_open3d.py`.
+        #[arg(long)]
+        export: Option<PathBuf>,
+    },
 }
 
 fn parse_shard(text: &str) -> Result<(usize, usize), String> {
@@ -904,6 +919,29 @@ fn cmd_materials(dirs: &[PathBuf], command: MaterialsCommand) -> i32 {
 
 fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
     match command {
+        BenchCommand::Raycast {
+            mesh,
+            views,
+            size,
+            export,
+        } => {
+            let options = crate::geometry::bench::RaycastBenchOptions {
+                views,
+                size,
+                export,
+                ..crate::geometry::bench::RaycastBenchOptions::new(mesh)
+            };
+            match crate::geometry::bench::raycast(&options) {
+                Ok(report) => {
+                    println!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
         BenchCommand::Materials => {
             let library = match library(dirs) {
                 Ok(library) => library,
