@@ -67,15 +67,15 @@ pub struct ViewSet {
     pub mask_time: Duration,
 }
 
-/// Renders every candidate mask, selects views, renders the selected views.
-pub fn select_and_render(
+/// The candidate cameras and `counts[part][view]`, the pixels of each part in
+/// each candidate's mask.
+pub fn candidate_counts(
     mesh: &Mesh,
     bvh: &Bvh,
-    options: &ViewSelectOptions,
-) -> Result<ViewSet, GeometryError> {
+    grid: &ViewGrid,
+) -> Result<(Vec<CandidateView>, Vec<Vec<u64>>), GeometryError> {
     let (center, radius) = mesh.bounding_sphere();
-    let candidates = options.grid.candidates(center, radius)?;
-    let start = Instant::now();
+    let candidates = grid.candidates(center, radius)?;
     let mut counts = vec![vec![0u64; candidates.len()]; mesh.parts.len()];
     for view in &candidates {
         let ids = part_mask(mesh, bvh, &view.camera);
@@ -86,6 +86,17 @@ pub fn select_and_render(
             counts[p][view.index] = c;
         }
     }
+    Ok((candidates, counts))
+}
+
+/// Renders every candidate mask, selects views, renders the selected views.
+pub fn select_and_render(
+    mesh: &Mesh,
+    bvh: &Bvh,
+    options: &ViewSelectOptions,
+) -> Result<ViewSet, GeometryError> {
+    let start = Instant::now();
+    let (candidates, counts) = candidate_counts(mesh, bvh, &options.grid)?;
     let mask_time = start.elapsed();
     let selection = select_views(&counts, options.grid.front_index(), options.threshold);
     let mut rendered = Vec::with_capacity(selection.views.len());
@@ -219,27 +230,64 @@ mod tests {
     use crate::geometry::load::{LoadOptions, load};
     use crate::geometry::mesh::test_data::{SWEETHOME3D, sweethome3d_dir};
 
-    /// The seven real models: every part gets a view with at least the
-    /// threshold, unless it is reported; masks add up; images decode.
+    /// The seven real models at the paper's threshold and resolution: every
+    /// part gets a selected view with at least 500 pixels, unless reported.
     #[test]
     fn every_sweethome3d_part_gets_a_view() {
         let dir = sweethome3d_dir();
-        let options = ViewSelectOptions {
-            white: WhiteRenderOptions {
-                samples: 4,
-                ..Default::default()
-            },
-            ..Default::default()
-        };
+        let grid = ViewGrid::default();
         for (file, _) in SWEETHOME3D {
             let (mesh, _) = load(&dir.join(file), &LoadOptions::default()).unwrap();
             let bvh = Bvh::new(&mesh);
-            let set = select_and_render(&mesh, &bvh, &options).unwrap();
-            let pixels = u64::from(options.grid.resolution).pow(2);
-            for v in 0..set.candidates.len() {
-                let total: u64 = set.counts.iter().map(|c| c[v]).sum();
+            let (candidates, counts) = candidate_counts(&mesh, &bvh, &grid).unwrap();
+            let pixels = u64::from(grid.resolution).pow(2);
+            for v in 0..candidates.len() {
+                let total: u64 = counts.iter().map(|c| c[v]).sum();
                 assert!(total > 0 && total < pixels, "{file} view {v}");
             }
+            let selection = select_views(&counts, grid.front_index(), DEFAULT_PIXEL_THRESHOLD);
+            assert_eq!(selection.views[0], grid.front_index());
+            for (p, (a, part)) in selection.parts.iter().zip(&mesh.parts).enumerate() {
+                let best = counts[p].iter().max().copied();
+                match a.coverage {
+                    Coverage::Ok => {
+                        assert!(a.pixels >= DEFAULT_PIXEL_THRESHOLD, "{file}: {}", part.name)
+                    }
+                    // Reported only when no candidate reaches the threshold.
+                    Coverage::BelowThreshold => assert!(
+                        best < Some(DEFAULT_PIXEL_THRESHOLD),
+                        "{file}: {}",
+                        part.name
+                    ),
+                    Coverage::Invisible => assert_eq!(best, Some(0), "{file}: {}", part.name),
+                }
+                if let Some(v) = a.view {
+                    assert!(selection.views.contains(&v));
+                }
+            }
+        }
+    }
+
+    /// The whole stage computation on real models, at a smaller size: the
+    /// images decode, and the mask agrees with the counts.
+    #[test]
+    fn selected_views_are_rendered_consistently() {
+        let dir = sweethome3d_dir();
+        let options = ViewSelectOptions {
+            grid: ViewGrid {
+                resolution: 128,
+                ..ViewGrid::default()
+            },
+            threshold: 32,
+            white: WhiteRenderOptions {
+                samples: 2,
+                ..Default::default()
+            },
+        };
+        for file in ["lbDesk/lbDesk.obj", "chairWithCushion/chairWithCushion.obj"] {
+            let (mesh, _) = load(&dir.join(file), &LoadOptions::default()).unwrap();
+            let bvh = Bvh::new(&mesh);
+            let set = select_and_render(&mesh, &bvh, &options).unwrap();
             let warnings = coverage_warnings(&mesh, &set, options.threshold);
             for (a, part) in set.selection.parts.iter().zip(&mesh.parts) {
                 let reported = warnings
@@ -250,21 +298,26 @@ mod tests {
                     "{file}: {} {a:?}",
                     part.name
                 );
-                if let Some(v) = a.view {
-                    assert!(set.selection.views.contains(&v));
-                }
             }
-            assert_eq!(set.selection.views[0], options.grid.front_index());
             let json = selection_json(&mesh, &set, &options);
             assert_eq!(json["parts"].as_array().unwrap().len(), mesh.parts.len());
             assert_eq!(json["views"].as_array().unwrap().len(), set.rendered.len());
-            let first = &set.rendered[0];
-            let mask = image::load_from_memory(&first.mask_png)
-                .unwrap()
-                .into_luma16();
-            let counted = part_pixel_counts(mask.as_raw(), mesh.parts.len());
-            let expected: Vec<u64> = set.counts.iter().map(|c| c[first.view.index]).collect();
-            assert_eq!(counted, expected, "{file}");
+            for rendered in &set.rendered {
+                let mask = image::load_from_memory(&rendered.mask_png)
+                    .unwrap()
+                    .into_luma16();
+                let counted = part_pixel_counts(mask.as_raw(), mesh.parts.len());
+                let expected: Vec<u64> =
+                    set.counts.iter().map(|c| c[rendered.view.index]).collect();
+                assert_eq!(counted, expected, "{file}");
+                for png in [
+                    &rendered.depth_png,
+                    &rendered.normal_png,
+                    &rendered.white_png,
+                ] {
+                    assert_eq!(image::load_from_memory(png).unwrap().width(), 128);
+                }
+            }
         }
     }
 }
