@@ -25,6 +25,10 @@ fn main() -> anyhow::Result<()> {
     if let Some(c) = arg("--answered") {
         params.answered_categories = c.parse()?;
     }
+    params.dump = arg("--dump").map(Into::into);
+    if let Some(c) = arg("--categories") {
+        params.categories = c.split(',').map(str::to_string).collect();
+    }
     let spec = match arg("--weights") {
         Some(w) => FeatureSpec {
             kind: FeatureKind::Vgg16,

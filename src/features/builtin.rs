@@ -6,7 +6,7 @@
 //! offline and in CI. Its output is deterministic forever: the weights come from
 //! [`BUILTIN_SEED`] through the crate's own fixed generator.
 //!
-//! Each layer is a convolution, a ReLU and a 9x9 box blur; the blurred ReLU
+//! Each layer is a convolution, a ReLU and a 17x17 box blur; the blurred ReLU
 //! responses are the layer's features (local "texture energy", as in classic
 //! filter-bank texture descriptors), and the next layer starts from their 2x2
 //! average pool. The blur matters for eq. 1, which compares feature maps pixel
@@ -15,10 +15,10 @@
 //!
 //! | layer | input | filters | output resolution |
 //! |---|---|---|---|
-//! | `rf1` | image, normalised to about zero mean and unit range | 24 of 5x5 | 1 |
-//! | `rf2` | avg-pool of `rf1` | 32 of 3x3 | 1/2 |
-//! | `rf3` | avg-pool of `rf2` | 32 of 3x3 | 1/4 |
-//! | `rf4` | avg-pool of `rf3` | 32 of 3x3 | 1/8 |
+//! | `rf1` | image, normalised to about zero mean and unit range | 48 of 5x5 | 1 |
+//! | `rf2` | avg-pool of `rf1` | 48 of 3x3 | 1/2 |
+//! | `rf3` | avg-pool of `rf2` | 48 of 3x3 | 1/4 |
+//! | `rf4` | avg-pool of `rf3` | 48 of 3x3 | 1/8 |
 
 use super::net::{Conv, Network, Op, Trace};
 use super::{FeatureError, FeatureExtractor};
@@ -29,10 +29,12 @@ use crate::util::Rng;
 pub const BUILTIN_SEED: u64 = 0x7e55_f10b_0000_0001;
 
 /// `(in channels, out channels, kernel size)` of the four convolutions.
-const LAYERS: [(usize, usize, usize); 4] = [(3, 24, 5), (24, 32, 3), (32, 32, 3), (32, 32, 3)];
+const LAYERS: [(usize, usize, usize); 4] = [(3, 48, 5), (48, 48, 3), (48, 48, 3), (48, 48, 3)];
 
-/// Radius of the box blur after each ReLU (a 9x9 window).
-const ENERGY_RADIUS: usize = 4;
+/// Radius of the box blur after each ReLU (a 17x17 window): eq. 1 compares
+/// maps at random placements, so only local statistics can agree, and wider
+/// windows make them steadier.
+const ENERGY_RADIUS: usize = 8;
 
 /// The built-in random-filter extractor.
 #[derive(Debug, Clone)]
@@ -84,7 +86,7 @@ impl Builtin {
 
 impl FeatureExtractor for Builtin {
     fn id(&self) -> &str {
-        "builtin-random-filters-v2"
+        "builtin-random-filters-v3"
     }
 
     fn layer_names(&self) -> Vec<String> {

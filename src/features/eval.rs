@@ -3,9 +3,11 @@
 //!
 //! For every material (the ground truth) a reference is made the way the
 //! synthetic diffusion backend disagrees with the exemplars: the material's
-//! maps rendered under a different light (moved off the camera axis, other
-//! intensity and tint), shown at a random texture scale, slightly warped, in
-//! an elliptical part on a background of another material. The oracle agent
+//! maps shaded like the exemplars but under another light (up to 15 degrees
+//! off the camera axis, another intensity and tint, and without the
+//! exemplar's fall-off and hot spot), shown at a random texture scale between
+//! 128 and 512 exemplar pixels across the part, slightly warped, in an
+//! elliptical part on a background of another material. The oracle agent
 //! answers the true category first, then the next most likely categories of
 //! the `mock` heuristic (a real agent lists a few plausible ones). The report
 //! gives the fraction of parts whose best match is the true material (top-1)
@@ -40,6 +42,8 @@ pub struct AccuracyParams {
     pub seed: u64,
     /// Only these categories (empty: all).
     pub categories: Vec<String>,
+    /// Write each case's reference beside its exemplar here (for looking at).
+    pub dump: Option<std::path::PathBuf>,
 }
 
 impl Default for AccuracyParams {
@@ -51,6 +55,7 @@ impl Default for AccuracyParams {
             matching: MatchParams::default(),
             seed: 1,
             categories: Vec::new(),
+            dump: None,
         }
     }
 }
@@ -99,14 +104,17 @@ fn reference(
     scale: f64,
     rng: &mut Rng,
 ) -> (image::RgbImage, Mask) {
+    // The exemplars' own set-up with the light moved off the camera (up to
+    // about 11 degrees) and another intensity.
     let angle = rng.range_f32(0.0, std::f32::consts::TAU);
+    let off = rng.range_f32(0.0, 5.0);
     let light = ExemplarLight {
         light_position: [
-            12.0 * angle.cos(),
-            12.0 * angle.sin(),
-            rng.range_f32(22.0, 32.0),
+            off * angle.cos(),
+            off * angle.sin(),
+            ExemplarLight::default().camera_height,
         ],
-        intensity: [rng.range_f32(2500.0, 4500.0); 3],
+        intensity: [rng.range_f32(2500.0, 4300.0); 3],
         ..ExemplarLight::default()
     };
     let lit = to_planar(&render_exemplar(truth, &light));
@@ -121,9 +129,12 @@ fn reference(
     let inside = |x: f32, y: f32| ((x - cx) / rx).powi(2) + ((y - cy) / ry).powi(2) <= 1.0;
     // Exemplar pixels per reference pixel, so that the box's longer side spans `scale`.
     let f = scale as f32 / (2.0 * rx.max(ry));
+    // The lit render is not stationary (fall-off, highlight), so the texture
+    // window stays inside it rather than wrapping.
+    let span = (f * 2.0 * rx.max(ry) + 8.0).min(lit.width as f32);
     let (ox, oy) = (
-        rng.range_f32(0.0, lit.width as f32),
-        rng.range_f32(0.0, lit.height as f32),
+        rng.range_f32(0.0, lit.width as f32 - span + 1.0),
+        rng.range_f32(0.0, lit.height as f32 - span + 1.0),
     );
     let (wa, wp) = (rng.range_f32(1.0, 3.0), rng.range_f32(0.01, 0.03));
     let n = lit.width as f32;
@@ -139,8 +150,9 @@ fn reference(
         if inside(x + 0.5, y + 0.5) {
             // A smooth warp, as generated images bend the texture.
             let (wx, wy) = (x + wa * (y * wp).sin(), y + wa * (x * wp).cos());
-            let tx = ((ox + wx * f).rem_euclid(n)) as u32 % lit.width as u32;
-            let ty = ((oy + wy * f).rem_euclid(n)) as u32 % lit.height as u32;
+            let r = rx.max(ry);
+            let tx = (ox + (wx - cx + r) * f).clamp(0.0, n - 1.0) as u32;
+            let ty = (oy + (wy - cy + r) * f).clamp(0.0, n - 1.0) as u32;
             (lit.get(c, tx, ty) * tint[c]).clamp(0.0, 1.0)
         } else {
             background.get(
@@ -199,6 +211,12 @@ pub fn library_accuracy(
             .chain(heuristic.into_iter().filter(|c| *c != truth.category))
             .take(params.answered_categories.max(1))
             .collect();
+        if let Some(dir) = &params.dump {
+            let side = crate::imaging::hconcat(&img, &truth.image().to_rgb());
+            // Looking at the cases is a convenience; a failed write does not stop the benchmark.
+            let _ = std::fs::create_dir_all(dir)
+                .map(|_| side.save(dir.join(format!("{}.png", truth.material))));
+        }
         let query = prepare_query(&img, &mask, extractor, &params.matching)?;
         let result = match_part(
             &query,

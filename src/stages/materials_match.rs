@@ -53,6 +53,8 @@ crate::stage_params! {
         pub work_size: usize = matching::DEFAULT_WORK_SIZE,
         /// Feature extractor: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}` (`vgg19`; optional `layers`).
         pub features: FeatureSpec = FeatureSpec::default(),
+        /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
+        pub max_categories: usize = 0,
     }
 }
 
@@ -344,6 +346,11 @@ impl StageKind for MaterialsMatch {
             let known: Vec<String> = ranked
                 .iter()
                 .filter(|c| exemplars.iter().any(|e| &e.category == *c))
+                .take(if params.max_categories == 0 {
+                    usize::MAX
+                } else {
+                    params.max_categories
+                })
                 .cloned()
                 .collect();
             let pool = if known.is_empty() {
@@ -569,6 +576,6 @@ pub(crate) mod tests {
             (material(3).as_str(), parts[3]["source"].as_str()),
             ("steel", Some("unseen"))
         );
-        assert_eq!(out["features"], "builtin-random-filters-v2");
+        assert_eq!(out["features"], "builtin-random-filters-v3");
     }
 }
