@@ -122,7 +122,7 @@ mod tests {
             .collect();
         assert_eq!(
             shapes,
-            [(24, 40, 24), (32, 20, 12), (32, 10, 6), (32, 5, 3)]
+            [(48, 40, 24), (48, 20, 12), (48, 10, 6), (48, 5, 3)]
         );
         assert_eq!(Builtin::new().features(&img).unwrap(), maps);
         assert_eq!(b.forward(&img).unwrap().maps, maps);
