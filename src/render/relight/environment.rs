@@ -1,0 +1,437 @@
+//! Environment lighting: an equirectangular map of linear radiance, read
+//! from a Radiance `.hdr` file or built in code, with importance sampling
+//! proportional to its luminance.
+//!
+//! Directions: Y up; the map's top row is straight up, its centre column
+//! looks along -Z (north, the way the front camera looks), and longitude
+//! grows towards +X (east). `rotation` turns the map about +Y.
+//!
+//! The map is piecewise constant per texel, and so is the sampling density in
+//! texel space: texel `(i, j)` is chosen with probability proportional to its
+//! luminance times `sin(theta)` of its row (its solid angle), then a point
+//! uniformly inside it. Converted to solid angle the density is
+//! `p(w) = P(i, j) W H / (2 pi^2 sin theta)` — exactly the density the
+//! samples have, so the estimator stays unbiased; see [`Environment::pdf`].
+
+use std::f32::consts::PI;
+use std::path::{Path, PathBuf};
+
+use glam::Vec3;
+
+/// Widest map kept in memory; larger files are box-filtered down to this.
+pub const MAX_WIDTH: usize = 1024;
+
+/// Why an environment could not be loaded.
+#[derive(Debug, thiserror::Error)]
+pub enum EnvironmentError {
+    #[error("cannot read environment `{}`: {reason}", path.display())]
+    Read { path: PathBuf, reason: String },
+    #[error(
+        "environment `{}` is {width}x{height}; expected an equirectangular map twice as wide as high",
+        path.display()
+    )]
+    Shape {
+        path: PathBuf,
+        width: u32,
+        height: u32,
+    },
+    #[error("environment `{}` has non-finite or negative radiance", path.display())]
+    Values { path: PathBuf },
+}
+
+/// A direction drawn from the environment.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvSample {
+    pub direction: Vec3,
+    pub radiance: Vec3,
+    /// Density w.r.t. solid angle.
+    pub pdf: f32,
+}
+
+/// An equirectangular environment with its sampling tables.
+#[derive(Debug, Clone)]
+pub struct Environment {
+    /// A name for reports (`sky`, a file name, ...).
+    pub name: String,
+    width: usize,
+    height: usize,
+    texels: Vec<Vec3>,
+    /// Radians about +Y.
+    rotation: f32,
+    /// `height + 1` entries, from 0 to 1.
+    row_cdf: Vec<f32>,
+    /// Per row, `width + 1` entries from 0 to 1.
+    col_cdf: Vec<f32>,
+    /// Probability of each texel.
+    prob: Vec<f32>,
+}
+
+impl Environment {
+    /// A map of `width x height` texels of linear RGB radiance, row-major from the top.
+    pub fn new(name: impl Into<String>, width: usize, height: usize, texels: Vec<Vec3>) -> Self {
+        assert_eq!(texels.len(), width * height, "texel count");
+        let mut env = Self {
+            name: name.into(),
+            width,
+            height,
+            texels,
+            rotation: 0.0,
+            row_cdf: Vec::new(),
+            col_cdf: Vec::new(),
+            prob: Vec::new(),
+        };
+        env.build_tables();
+        env
+    }
+
+    /// A map baked from a radiance function of the direction.
+    pub fn from_fn(
+        name: impl Into<String>,
+        width: usize,
+        height: usize,
+        radiance: impl Fn(Vec3) -> Vec3,
+    ) -> Self {
+        let mut texels = Vec::with_capacity(width * height);
+        for j in 0..height {
+            for i in 0..width {
+                let u = (i as f32 + 0.5) / width as f32;
+                let v = (j as f32 + 0.5) / height as f32;
+                texels.push(radiance(direction_of(u, v)));
+            }
+        }
+        Self::new(name, width, height, texels)
+    }
+
+    /// Reads an equirectangular Radiance `.hdr` (or any image the `image`
+    /// crate decodes; 8-bit files are taken as sRGB-ish display values).
+    pub fn load(path: &Path) -> Result<Self, EnvironmentError> {
+        let img = image::open(path)
+            .map_err(|e| EnvironmentError::Read {
+                path: path.to_path_buf(),
+                reason: e.to_string(),
+            })?
+            .into_rgb32f();
+        let (w, h) = img.dimensions();
+        if h == 0 || w.abs_diff(2 * h) > w / 50 {
+            return Err(EnvironmentError::Shape {
+                path: path.to_path_buf(),
+                width: w,
+                height: h,
+            });
+        }
+        if img.as_raw().iter().any(|v| !v.is_finite() || *v < 0.0) {
+            return Err(EnvironmentError::Values {
+                path: path.to_path_buf(),
+            });
+        }
+        let factor = (w as usize).div_ceil(MAX_WIDTH);
+        let (width, height) = (w as usize / factor, h as usize / factor);
+        let mut texels = vec![Vec3::ZERO; width * height];
+        for (j, row) in texels.chunks_mut(width).enumerate() {
+            for (i, t) in row.iter_mut().enumerate() {
+                let mut sum = Vec3::ZERO;
+                for dy in 0..factor {
+                    for dx in 0..factor {
+                        let p = img.get_pixel((i * factor + dx) as u32, (j * factor + dy) as u32);
+                        sum += Vec3::from_array(p.0);
+                    }
+                }
+                *t = sum / (factor * factor) as f32;
+            }
+        }
+        let name = path
+            .file_name()
+            .map_or_else(|| "hdr".into(), |n| n.to_string_lossy().into_owned());
+        Ok(Self::new(name, width, height, texels))
+    }
+
+    /// The same map turned by `degrees` about +Y (counter-clockwise seen from above).
+    pub fn rotated(mut self, degrees: f32) -> Self {
+        self.rotation = degrees.to_radians();
+        self
+    }
+
+    /// The same map with every texel multiplied by `k`.
+    pub fn scaled(mut self, k: f32) -> Self {
+        for t in &mut self.texels {
+            *t *= k;
+        }
+        self
+    }
+
+    pub fn width(&self) -> usize {
+        self.width
+    }
+
+    pub fn height(&self) -> usize {
+        self.height
+    }
+
+    /// The luminance of the irradiance on a surface facing straight up
+    /// (`integral of L cos` over the upper hemisphere), used to set exposure.
+    pub fn upward_irradiance(&self) -> f32 {
+        let mut sum = 0.0f64;
+        for j in 0..self.height {
+            let (theta, d_omega) = self.row_geometry(j);
+            let cos = theta.cos().max(0.0);
+            let row: f64 = self.texels[j * self.width..(j + 1) * self.width]
+                .iter()
+                .map(|t| f64::from(luminance(*t)))
+                .sum();
+            sum += row * f64::from(cos * d_omega);
+        }
+        sum as f32
+    }
+
+    /// Polar angle of row `j`'s centre and the solid angle of one of its texels.
+    fn row_geometry(&self, j: usize) -> (f32, f32) {
+        let theta = PI * (j as f32 + 0.5) / self.height as f32;
+        let d_theta = PI / self.height as f32;
+        let d_phi = 2.0 * PI / self.width as f32;
+        (theta, theta.sin() * d_theta * d_phi)
+    }
+
+    fn build_tables(&mut self) {
+        let (w, h) = (self.width, self.height);
+        let mut weights = vec![0.0f64; w * h];
+        for j in 0..h {
+            let sin = f64::from(self.row_geometry(j).0.sin());
+            for i in 0..w {
+                weights[j * w + i] = f64::from(luminance(self.texels[j * w + i]).max(0.0)) * sin;
+            }
+        }
+        let total: f64 = weights.iter().sum();
+        self.prob = vec![0.0; w * h];
+        self.col_cdf = vec![0.0; h * (w + 1)];
+        self.row_cdf = vec![0.0; h + 1];
+        if total <= 0.0 {
+            return;
+        }
+        let mut acc_rows = 0.0f64;
+        for j in 0..h {
+            let row = &weights[j * w..(j + 1) * w];
+            let row_sum: f64 = row.iter().sum();
+            let cdf = &mut self.col_cdf[j * (w + 1)..(j + 1) * (w + 1)];
+            let mut acc = 0.0f64;
+            for (i, &x) in row.iter().enumerate() {
+                acc += x;
+                cdf[i + 1] = if row_sum > 0.0 {
+                    (acc / row_sum) as f32
+                } else {
+                    (i + 1) as f32 / w as f32
+                };
+                self.prob[j * w + i] = (x / total) as f32;
+            }
+            cdf[w] = 1.0;
+            acc_rows += row_sum;
+            self.row_cdf[j + 1] = (acc_rows / total) as f32;
+        }
+        self.row_cdf[h] = 1.0;
+    }
+
+    /// Whether the map has any light to sample.
+    pub fn is_dark(&self) -> bool {
+        self.row_cdf.last().is_none_or(|&c| c <= 0.0)
+    }
+
+    fn to_local(&self, d: Vec3) -> Vec3 {
+        let (s, c) = self.rotation.sin_cos();
+        Vec3::new(c * d.x - s * d.z, d.y, s * d.x + c * d.z)
+    }
+
+    fn to_world(&self, d: Vec3) -> Vec3 {
+        let (s, c) = self.rotation.sin_cos();
+        Vec3::new(c * d.x + s * d.z, d.y, -s * d.x + c * d.z)
+    }
+
+    /// The texel a world direction falls in.
+    fn texel_of(&self, d: Vec3) -> (usize, usize, f32) {
+        let l = self.to_local(d);
+        let (u, v) = uv_of(l);
+        let i = ((u * self.width as f32) as usize).min(self.width - 1);
+        let j = ((v * self.height as f32) as usize).min(self.height - 1);
+        let sin = (1.0 - l.y * l.y).max(0.0).sqrt();
+        (i, j, sin)
+    }
+
+    /// Radiance arriving from direction `d` (unit, pointing away from the receiver).
+    pub fn radiance(&self, d: Vec3) -> Vec3 {
+        let (i, j, _) = self.texel_of(d);
+        self.texels[j * self.width + i]
+    }
+
+    /// The solid-angle density with which [`Environment::sample`] returns `d`.
+    pub fn pdf(&self, d: Vec3) -> f32 {
+        let (i, j, sin) = self.texel_of(d);
+        if sin < 1e-6 {
+            return 0.0;
+        }
+        self.prob[j * self.width + i] * (self.width * self.height) as f32 / (2.0 * PI * PI * sin)
+    }
+
+    /// Draws a direction from two uniform numbers in `[0, 1)`; `None` when
+    /// the map is dark or the sample lands on a pole.
+    pub fn sample(&self, u1: f32, u2: f32) -> Option<EnvSample> {
+        if self.is_dark() {
+            return None;
+        }
+        let (j, dv) = pick(&self.row_cdf, u1);
+        let w = self.width;
+        let (i, du) = pick(&self.col_cdf[j * (w + 1)..(j + 1) * (w + 1)], u2);
+        let u = (i as f32 + du) / w as f32;
+        let v = (j as f32 + dv) / self.height as f32;
+        let local = direction_of(u, v);
+        let sin = (1.0 - local.y * local.y).max(0.0).sqrt();
+        let p = self.prob[j * w + i];
+        if sin < 1e-6 || p <= 0.0 {
+            return None;
+        }
+        Some(EnvSample {
+            direction: self.to_world(local),
+            radiance: self.texels[j * w + i],
+            pdf: p * (w * self.height) as f32 / (2.0 * PI * PI * sin),
+        })
+    }
+}
+
+/// The bin of a CDF (`n + 1` entries) that `x` falls in, and where inside it.
+fn pick(cdf: &[f32], x: f32) -> (usize, f32) {
+    let n = cdf.len() - 1;
+    // The first entry greater than x closes the bin.
+    let k = cdf.partition_point(|&c| c <= x).clamp(1, n) - 1;
+    let width = cdf[k + 1] - cdf[k];
+    let t = if width > 0.0 {
+        ((x - cdf[k]) / width).clamp(0.0, 0.999_999)
+    } else {
+        0.5
+    };
+    (k, t)
+}
+
+/// The local direction at map coordinates `(u, v)` in `[0, 1]^2`.
+pub fn direction_of(u: f32, v: f32) -> Vec3 {
+    let theta = PI * v;
+    let phi = 2.0 * PI * (u - 0.5);
+    let s = theta.sin();
+    Vec3::new(s * phi.sin(), theta.cos(), -s * phi.cos())
+}
+
+/// The map coordinates of a local unit direction.
+pub fn uv_of(d: Vec3) -> (f32, f32) {
+    let theta = d.y.clamp(-1.0, 1.0).acos();
+    let phi = d.x.atan2(-d.z);
+    (
+        (phi / (2.0 * PI) + 0.5).rem_euclid(1.0),
+        (theta / PI).clamp(0.0, 1.0),
+    )
+}
+
+/// Rec. 709 luminance of linear RGB.
+pub fn luminance(c: Vec3) -> f32 {
+    0.2126 * c.x + 0.7152 * c.y + 0.0722 * c.z
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::util::Rng;
+
+    /// A sky with a bright sun: a hard case for sampling.
+    fn test_env() -> Environment {
+        let sun = Vec3::new(0.5, 0.6, 0.3).normalize();
+        Environment::from_fn("test", 64, 32, |d| {
+            let sky = Vec3::new(0.3, 0.5, 0.9) * (0.2 + d.y.max(0.0));
+            let s = if d.dot(sun) > 0.995 { 40.0 } else { 0.0 };
+            sky + Vec3::splat(s)
+        })
+        .rotated(30.0)
+    }
+
+    #[test]
+    fn directions_and_map_coordinates_invert() {
+        for (u, v) in [(0.1, 0.2), (0.5, 0.5), (0.9, 0.7), (0.26, 0.01)] {
+            let (u2, v2) = uv_of(direction_of(u, v));
+            assert!((u - u2).abs() < 1e-5 && (v - v2).abs() < 1e-5, "{u} {v}");
+        }
+        assert!((direction_of(0.5, 0.5) - Vec3::NEG_Z).length() < 1e-6);
+        assert!((direction_of(0.75, 0.5) - Vec3::X).length() < 1e-6);
+        assert!((direction_of(0.3, 0.0) - Vec3::Y).length() < 1e-6);
+    }
+
+    #[test]
+    fn pdf_integrates_to_one_and_matches_the_samples() {
+        let env = test_env();
+        // Integral of the pdf over the sphere, by a fine midpoint rule.
+        let (nu, nv) = (512, 256);
+        let mut integral = 0.0f64;
+        for j in 0..nv {
+            for i in 0..nu {
+                let (u, v) = ((i as f32 + 0.5) / nu as f32, (j as f32 + 0.5) / nv as f32);
+                let d_omega = (PI * v).sin() * (PI / nv as f32) * (2.0 * PI / nu as f32);
+                integral += f64::from(env.pdf(env.to_world(direction_of(u, v))) * d_omega);
+            }
+        }
+        assert!((integral - 1.0).abs() < 0.01, "{integral}");
+        // Monte Carlo estimates of the integral of L over the sphere by the
+        // importance sampler agree with the quadrature of the map.
+        let mut exact = Vec3::ZERO;
+        for j in 0..env.height {
+            let (_, d_omega) = env.row_geometry(j);
+            for i in 0..env.width {
+                exact += env.texels[j * env.width + i] * d_omega;
+            }
+        }
+        let mut rng = Rng::new(5);
+        let n = 20_000;
+        let mut estimate = Vec3::ZERO;
+        for _ in 0..n {
+            let s = env.sample(rng.next_f32(), rng.next_f32()).unwrap();
+            assert!(
+                (env.pdf(s.direction) - s.pdf).abs() <= 1e-3 * s.pdf,
+                "pdf mismatch"
+            );
+            assert_eq!(env.radiance(s.direction), s.radiance);
+            estimate += s.radiance / s.pdf;
+        }
+        estimate /= n as f32;
+        assert!(
+            (estimate - exact).abs().max_element() < 0.02 * exact.max_element(),
+            "{estimate} vs {exact}"
+        );
+    }
+
+    #[test]
+    fn hdr_files_load_and_bad_shapes_are_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("env.hdr");
+        let img =
+            image::Rgb32FImage::from_fn(16, 8, |x, y| image::Rgb([x as f32, y as f32 * 0.5, 2.0]));
+        image::DynamicImage::ImageRgb32F(img).save(&path).unwrap();
+        let env = Environment::load(&path).unwrap();
+        assert_eq!((env.width(), env.height()), (16, 8));
+        let t = env.radiance(env.to_world(direction_of(3.5 / 16.0, 5.5 / 8.0)));
+        assert!(
+            (t - Vec3::new(3.0, 2.5, 2.0)).abs().max_element() < 0.1,
+            "{t}"
+        );
+        let square = dir.path().join("square.hdr");
+        let img = image::Rgb32FImage::from_fn(8, 8, |_, _| image::Rgb([1.0, 1.0, 1.0]));
+        image::DynamicImage::ImageRgb32F(img).save(&square).unwrap();
+        let err = Environment::load(&square).unwrap_err().to_string();
+        assert!(err.contains("8x8") && err.contains("square.hdr"), "{err}");
+        let err = Environment::load(&dir.path().join("none.hdr"))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("none.hdr"), "{err}");
+    }
+
+    #[test]
+    fn upward_irradiance_of_a_uniform_sky_is_pi() {
+        let env = Environment::from_fn("white", 64, 32, |_| Vec3::ONE);
+        assert!(
+            (env.upward_irradiance() - PI).abs() < 0.01,
+            "{}",
+            env.upward_irradiance()
+        );
+    }
+}
