@@ -128,6 +128,39 @@ pub enum Command {
         #[command(flatten)]
         workflow: WorkflowArgs,
     },
+    /// One static HTML page with the images of every item (default `<out>/report/`).
+    Report {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// The folder to write `index.html` and its images to.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+    },
+    /// Write (and with --submit, submit) a Slurm job array: task I runs shard I/N,
+    /// and a dependent job writes the workflow's progress when they are done.
+    Slurm {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Number of array tasks (shards).
+        #[arg(long, value_name = "N", value_parser = clap::value_parser!(u32).range(1..))]
+        array: u32,
+        #[arg(long, value_name = "P")]
+        partition: Option<String>,
+        /// Time limit per task, e.g. `4:00:00`.
+        #[arg(long, value_name = "T")]
+        time: Option<String>,
+        /// CPUs per task (each task runs as many worker threads).
+        #[arg(long, value_name = "C", value_parser = clap::value_parser!(u32).range(1..))]
+        cpus: Option<u32>,
+        /// Memory per task, e.g. `8G`.
+        #[arg(long, value_name = "M")]
+        mem: Option<String>,
+        /// Submit with `sbatch` and print the job ids.
+        #[arg(long)]
+        submit: bool,
+        #[arg(long)]
+        json: bool,
+    },
     /// The procedural material library: list, render, contact sheet, self-fit.
     Materials {
         #[command(subcommand)]
@@ -193,6 +226,19 @@ pub enum MaterialsCommand {
 pub enum BenchCommand {
     /// Forward and forward+backward time of the library's largest graph at 512^2 and 2048^2.
     Materials,
+    /// BVH build time and primary-ray throughput (Mrays/s) over the part masks
+    /// of all candidate views; `--export` writes the rays for the Open3D peer
+    /// (`benches/peers/raycast_open3d.py`).
+    Raycast {
+        #[arg(long, value_name = "PATH")]
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 16)]
+        views: u32,
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, value_name = "DIR")]
+        export: Option<PathBuf>,
+    },
 }
 
 fn parse_shard(text: &str) -> Result<(usize, usize), String> {
@@ -285,6 +331,38 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Stages { json, markdown } => cmd_stages(json, markdown),
         Command::Verify { workflow } => cmd_verify(&workflow),
         Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
+        Command::Report { workflow, out } => cmd_report(&workflow, out.as_deref()),
+        Command::Slurm {
+            workflow,
+            array,
+            partition,
+            time,
+            cpus,
+            mem,
+            submit,
+            json,
+        } => {
+            let workflow_file = crate::util::absolute(&workflow.workflow);
+            match load(&workflow) {
+                Ok(wf) => crate::slurm::cli(
+                    &wf,
+                    crate::slurm::ArrayRequest {
+                        workflow: workflow_file,
+                        set: workflow.set,
+                        services: workflow.service,
+                        tasks: array as usize,
+                        partition,
+                        time,
+                        cpus: cpus.map(|c| c as usize),
+                        mem,
+                        ..Default::default()
+                    },
+                    submit,
+                    json,
+                ),
+                Err(code) => code,
+            }
+        }
         Command::Materials { command } => cmd_materials(&cli.materials, command),
         Command::Bench { command } => cmd_bench(&cli.materials, command),
     };
@@ -839,6 +917,27 @@ fn cmd_materials(dirs: &[PathBuf], command: MaterialsCommand) -> i32 {
 
 fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
     match command {
+        BenchCommand::Raycast {
+            mesh,
+            views,
+            size,
+            export,
+        } => {
+            let mut options = crate::geometry::bench::RaycastBenchOptions::new(mesh);
+            options.views = views;
+            options.size = size;
+            options.export = export;
+            match crate::geometry::bench::raycast(&options) {
+                Ok(report) => {
+                    println!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    EXIT_INVALID
+                }
+            }
+        }
         BenchCommand::Materials => {
             let library = match library(dirs) {
                 Ok(library) => library,
@@ -851,6 +950,28 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                     1
                 }
             }
+        }
+    }
+}
+
+fn cmd_report(args: &WorkflowArgs, out: Option<&std::path::Path>) -> i32 {
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    match crate::report::write(&workflow, out) {
+        Ok(summary) => {
+            println!(
+                "{} ({} items, {} images)",
+                summary.index.display(),
+                summary.items,
+                summary.images
+            );
+            0
+        }
+        Err(err) => {
+            eprintln!("error: {err}");
+            1
         }
     }
 }

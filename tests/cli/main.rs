@@ -3,5 +3,7 @@
 
 mod bad_inputs;
 mod export;
+mod report;
 mod runner;
+mod slurm;
 mod support;
