@@ -9,8 +9,10 @@ pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
 pub mod masks_segment;
+pub mod materials_export;
 pub mod materials_match;
 pub mod mesh_load;
+pub mod preview_relight;
 pub mod references_generate;
 pub mod views_select;
 
@@ -32,6 +34,8 @@ pub fn registry() -> &'static Registry {
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
             Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
             Box::new(Kind::<masks_segment::MasksSegment>::new()),
+            Box::new(Kind::<materials_export::MaterialsExport>::new()),
+            Box::new(Kind::<preview_relight::PreviewRelight>::new()),
         ])
         .expect("stage kind names are unique")
     })
