@@ -158,3 +158,105 @@ fn the_khronos_validator_finds_no_errors() {
     }
     assert!(result.status.success());
 }
+
+/// Copies a folder's files (one level of subfolders) into `dest`.
+fn copy_dir(src: &Path, dest: &Path) {
+    std::fs::create_dir_all(dest).unwrap();
+    for entry in std::fs::read_dir(src).unwrap().flatten() {
+        let target = dest.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+#[test]
+fn export_and_relight_publish_to_the_items_out_folder() {
+    let project = crate::support::Project::new();
+    copy_dir(&sweethome3d().join("table"), &project.path("data/table"));
+    project.file(
+        "data/items.jsonl",
+        r#"{"id": "table", "mesh": "table/table.obj", "prompt": "a walnut table", "object": "table"}"#,
+    );
+    // What materials.optimize would leave: fitted.json and the graphs.
+    let lib = Library::embedded().unwrap();
+    for (part, material) in [("TableTop", "walnut"), ("TableFeet", "brushed_steel")] {
+        project.file(
+            &format!("fitted/graphs/{part}.toml"),
+            &lib.get(material).unwrap().graph.to_toml(),
+        );
+    }
+    project.file(
+        "fitted/fitted.json",
+        r#"{"parts": [
+            {"name": "TableTop", "material": "walnut", "category": "wood", "graph": "graphs/TableTop.toml", "uv_scale": 2.0, "fit_psnr": 31.0, "view": 0},
+            {"name": "TableFeet", "material": "brushed_steel", "category": "metal", "graph": "graphs/TableFeet.toml", "uv_scale": 1.0}],
+          "lights": [{"name": "top", "rgb": [1.0, 1.0, 1.0]}], "loss_curve": {"total": [0.3, 0.1]}}"#,
+    );
+    let fitted = project.path("fitted");
+    project.file(
+        "wf.toml",
+        &format!(
+            r#"
+[workflow]
+name = "export"
+cache = "cache"
+out = "out"
+seed = 3
+
+[dataset]
+kind = "manifest"
+path = "data/items.jsonl"
+
+[stage.load]
+kind = "mesh.load"
+
+[stage.optimize]
+kind = "command"
+params = {{ argv = ["sh", "-c", "cp -r {fitted}/. {{output.fitted}}"], outputs = ["fitted"], output_types = {{ fitted = "dir" }} }}
+
+[stage.export]
+kind = "materials.export"
+inputs = {{ mesh = "load.mesh", fitted = "optimize.fitted" }}
+params = {{ size = 32, glb = true }}
+
+[stage.relight]
+kind = "preview.relight"
+inputs = {{ mesh = "load.mesh", fitted = "optimize.fitted" }}
+params = {{ size = 32, resolution = 24, samples = 2, environments = ["indoor"] }}
+"#,
+            fitted = fitted.display()
+        ),
+    );
+    let run = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(run.counts(), (4, 0, 0, 0), "{}", run.stderr());
+    let out = project.path("out/table");
+    for f in [
+        "model.gltf",
+        "model.bin",
+        "model.glb",
+        "model.obj",
+        "model.mtl",
+        "maps/TableTop_basecolor.png",
+        "maps/TableFeet_roughness.png",
+        "graphs/TableTop.toml",
+        "provenance.json",
+        "relight/contact_sheet.png",
+        "relight/env_indoor_view0.png",
+        "relight/point_ne_view2.png",
+        "relight/point_se_view1.png",
+        "relight/index.json",
+    ] {
+        assert!(out.join(f).is_file(), "{f} was not published");
+    }
+    let prov: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(out.join("provenance.json")).unwrap()).unwrap();
+    assert_eq!(prov["prompt"], "a walnut table");
+    assert_eq!(prov["seed"], 3);
+    assert_eq!(prov["stage"], "export");
+    // A rerun is fully cached.
+    let again = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(again.counts(), (0, 4, 0, 0));
+}
