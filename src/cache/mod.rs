@@ -34,6 +34,7 @@ pub use maintenance::{GcReport, VerifyReport, parse_size};
 
 use std::fs::{self, File};
 use std::io::{self, Read, Write};
+use std::os::unix::fs::MetadataExt;
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 
@@ -135,10 +136,30 @@ impl Store {
     /// Stores a file's content, moving the file into the store. Returns the
     /// digest and size.
     pub fn put_file(&self, path: &Path) -> Result<(BlobDigest, u64)> {
+        self.store_file(path, true)
+    }
+
+    /// Stores a file's content; moves it when `may_move` and the file is the
+    /// stage's own, copies it otherwise.
+    ///
+    /// A file is the stage's own only if it is a plain file with one link: a
+    /// symbolic or hard link to an input or a dataset file (`ln -s`, `ln`, or
+    /// `cp -l`) would otherwise be made read-only and moved into the store,
+    /// changing a file outside the cache and leaving a blob whose content
+    /// depends on it.
+    fn store_file(&self, path: &Path, may_move: bool) -> Result<(BlobDigest, u64)> {
+        let link = ctx("cannot stat", path, fs::symlink_metadata(path))?;
+        let owned = may_move && link.file_type().is_file() && link.nlink() == 1;
         let (digest, size) = hash_file(path)?;
         let target = self.blob_path(&digest);
         if self.blob_state(&digest, size) == BlobState::Ok {
-            let _ = fs::remove_file(path);
+            if owned {
+                let _ = fs::remove_file(path);
+            }
+            return Ok((digest, size));
+        }
+        if !owned {
+            self.write_blob_bytes(&digest, &ctx("cannot read", path, fs::read(path))?)?;
             return Ok((digest, size));
         }
         let parent = target.parent().expect("blob paths have a parent");
@@ -180,13 +201,16 @@ impl Store {
     /// Stores a file or folder artefact written by a stage.
     pub fn put_artifact(&self, path: &Path, ty: ArtifactType) -> Result<Artifact> {
         if ty.is_dir() {
+            // An output folder that is a link to another folder is listed
+            // through the link, but its files belong to someone else: copied.
+            let linked = fs::symlink_metadata(path).is_ok_and(|m| m.file_type().is_symlink());
             let mut files = Vec::new();
             collect_files(path, path, &mut files)?;
             files.sort();
             let mut manifest = DirManifest { files: Vec::new() };
             let mut total = 0;
             for relative in files {
-                let (digest, size) = self.put_file(&path.join(&relative))?;
+                let (digest, size) = self.store_file(&path.join(&relative), !linked)?;
                 total += size;
                 manifest.files.push(ManifestFile {
                     path: relative.to_string_lossy().replace('\\', "/"),
@@ -256,12 +280,33 @@ impl Store {
         if !artifact.ty.is_dir() {
             return true;
         }
-        match self.read_manifest(&artifact.digest) {
+        let intact = match self.read_manifest(&artifact.digest) {
             Some(manifest) => manifest
                 .files
                 .iter()
                 .all(|f| self.blob_state(&f.digest, f.size) == BlobState::Ok),
             None => false,
+        };
+        if !intact {
+            self.drop_materialized(&artifact.digest);
+        }
+        intact
+    }
+
+    /// Forgets the materialised copy of a folder whose files are damaged or
+    /// gone. Its files are hard links to the blobs, so an edit to a blob
+    /// reached them too; once the folder is stored again, [`Self::materialize`]
+    /// must build it afresh instead of handing out the damaged copy.
+    fn drop_materialized(&self, digest: &BlobDigest) {
+        let dirs = self.root.join("dirs");
+        let target = dirs.join(digest.as_str());
+        if !target.exists() {
+            return;
+        }
+        // Out of the way first, so no reader sees a half-deleted folder.
+        let aside = dirs.join(format!(".stale-{}-{}", digest.as_str(), std::process::id()));
+        if fs::rename(&target, &aside).is_ok() {
+            let _ = fs::remove_dir_all(&aside);
         }
     }
 
@@ -522,6 +567,92 @@ mod tests {
         assert_eq!(store.blob_state(&digest, 5), BlobState::Corrupt);
         assert!(!path.exists());
         assert_eq!(store.blob_state(&digest, 5), BlobState::Missing);
+    }
+
+    /// A blob edited in place also changes the hard links of a materialised
+    /// folder; once the folder is stored again, it is materialised afresh.
+    #[test]
+    fn a_healed_folder_is_materialised_afresh() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("cache")).unwrap();
+        let write = |name: &str| {
+            let src = dir.path().join(name);
+            fs::create_dir_all(&src).unwrap();
+            fs::write(src.join("f.txt"), b"good").unwrap();
+            src
+        };
+        let artifact = store
+            .put_artifact(&write("one"), ArtifactType::Dir)
+            .unwrap();
+        let manifest = store.read_manifest(&artifact.digest).unwrap();
+        let blob = store.blob_path(&manifest.files[0].digest);
+        let first = store.materialize(&artifact).unwrap();
+        let mut perms = fs::metadata(&blob).unwrap().permissions();
+        #[allow(clippy::permissions_set_readonly_false)]
+        perms.set_readonly(false);
+        fs::set_permissions(&blob, perms).unwrap();
+        std::thread::sleep(std::time::Duration::from_millis(10));
+        fs::write(&blob, b"evil").unwrap();
+        assert_eq!(fs::read(first.join("f.txt")).unwrap(), b"evil");
+        assert!(!store.artifact_ok(&artifact));
+        let again = store
+            .put_artifact(&write("two"), ArtifactType::Dir)
+            .unwrap();
+        assert_eq!(again, artifact);
+        let path = store.materialize(&again).unwrap();
+        assert_eq!(fs::read(path.join("f.txt")).unwrap(), b"good");
+    }
+
+    /// A stage output that links to a file outside the staging folder is
+    /// copied: the outside file keeps its place and its permissions.
+    #[test]
+    fn linked_outputs_are_copied_and_their_targets_left_alone() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("cache")).unwrap();
+        let outside = dir.path().join("dataset");
+        fs::create_dir_all(&outside).unwrap();
+        fs::write(outside.join("a.txt"), b"user data a").unwrap();
+        fs::write(outside.join("b.txt"), b"user data b").unwrap();
+        let staging = dir.path().join("staging");
+        fs::create_dir_all(&staging).unwrap();
+        std::os::unix::fs::symlink(outside.join("a.txt"), staging.join("sym")).unwrap();
+        fs::hard_link(outside.join("b.txt"), staging.join("hard")).unwrap();
+        std::os::unix::fs::symlink(&outside, staging.join("folder")).unwrap();
+
+        let sym = store
+            .put_artifact(&staging.join("sym"), ArtifactType::File)
+            .unwrap();
+        let hard = store
+            .put_artifact(&staging.join("hard"), ArtifactType::File)
+            .unwrap();
+        let folder = store
+            .put_artifact(&staging.join("folder"), ArtifactType::Dir)
+            .unwrap();
+        for name in ["a.txt", "b.txt"] {
+            let meta = fs::metadata(outside.join(name)).unwrap();
+            assert!(
+                !meta.permissions().readonly(),
+                "`{name}` was made read-only"
+            );
+        }
+        assert_eq!(fs::read(outside.join("a.txt")).unwrap(), b"user data a");
+        let blob = store.blob_path(&sym.digest);
+        let link = fs::symlink_metadata(&blob).unwrap();
+        assert!(link.file_type().is_file(), "the blob is a copy, not a link");
+        assert_eq!(link.nlink(), 1);
+        assert_eq!(fs::read(&blob).unwrap(), b"user data a");
+        assert_eq!(
+            fs::read(store.blob_path(&hard.digest)).unwrap(),
+            b"user data b"
+        );
+        // The folder's files were copied, not moved out of the dataset.
+        assert_eq!(folder.files, Some(2));
+        assert!(outside.join("b.txt").is_file());
+        fs::write(outside.join("a.txt"), b"edited").unwrap();
+        assert!(
+            store.artifact_ok(&sym),
+            "the blob does not follow the user's file"
+        );
     }
 
     #[test]

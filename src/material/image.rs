@@ -167,17 +167,21 @@ pub fn splat(buf: &mut [f32], n: usize, c: usize, x: f32, y: f32, g: &[f32]) {
 /// Runs `f(j, acc)` for every row `j < rows` in parallel and sums the `k`
 /// accumulators: how adjoints reduce parameter gradients (in f64, so sums over
 /// millions of pixels keep their precision).
+///
+/// Each row gets its own accumulator and the rows are summed in order, so the
+/// result is bit-identical whatever the thread count and scheduling (a rayon
+/// `fold`/`reduce` groups the additions by how work happened to be split,
+/// which made gradients, and so fitted materials, differ from run to run).
 pub fn par_rows_sum(rows: usize, k: usize, f: impl Fn(usize, &mut [f64]) + Sync) -> Vec<f64> {
-    (0..rows)
+    let per_row: Vec<Vec<f64>> = (0..rows)
         .into_par_iter()
-        .fold(
-            || vec![0.0f64; k],
-            |mut acc, j| {
-                f(j, &mut acc);
-                acc
-            },
-        )
-        .reduce(|| vec![0.0f64; k], add_vecs)
+        .map(|j| {
+            let mut acc = vec![0.0f64; k];
+            f(j, &mut acc);
+            acc
+        })
+        .collect();
+    sum_in_order(per_row, k)
 }
 
 /// Like [`par_rows_sum`], but `f(j, rows, acc)` also gets row `j` of each image
@@ -195,29 +199,40 @@ pub fn par_rows_multi(
             per_row[j].push(row);
         }
     }
-    per_row
+    let sums: Vec<Vec<f64>> = per_row
         .into_par_iter()
         .enumerate()
-        .fold(
-            || vec![0.0f64; k],
-            |mut acc, (j, mut slices)| {
-                f(j, &mut slices, &mut acc);
-                acc
-            },
-        )
-        .reduce(|| vec![0.0f64; k], add_vecs)
+        .map(|(j, mut slices)| {
+            let mut acc = vec![0.0f64; k];
+            f(j, &mut slices, &mut acc);
+            acc
+        })
+        .collect();
+    sum_in_order(sums, k)
 }
 
-/// Scatter in parallel without races: the rows are cut into one band per
-/// thread, each band adds into a private buffer of `len` floats (and `k`
-/// gradient sums), and the buffers are summed at the end.
+/// The element-wise sum of `parts`, added in their order (deterministic).
+fn sum_in_order(parts: Vec<Vec<f64>>, k: usize) -> Vec<f64> {
+    parts.into_iter().fold(vec![0.0f64; k], add_vecs)
+}
+
+/// The number of bands [`par_scatter`] cuts rows into. It is fixed, not the
+/// thread count: the bands' buffers are summed at the end, and a different
+/// number of bands groups the float additions differently, so the result
+/// would depend on the machine and on `-j`.
+pub const SCATTER_BANDS: usize = 8;
+
+/// Scatter in parallel without races: the rows are cut into
+/// [`SCATTER_BANDS`] bands, each band adds into a private buffer of `len`
+/// floats (and `k` gradient sums), and the buffers are summed at the end, in
+/// band order.
 pub fn par_scatter(
     rows: usize,
     len: usize,
     k: usize,
     f: impl Fn(usize, &mut [f32], &mut [f64]) + Sync,
 ) -> (Vec<f32>, Vec<f64>) {
-    let bands = rayon::current_num_threads().clamp(1, rows.max(1));
+    let bands = SCATTER_BANDS.clamp(1, rows.max(1));
     let per = rows.div_ceil(bands);
     let parts: Vec<(Vec<f32>, Vec<f64>)> = (0..bands)
         .into_par_iter()

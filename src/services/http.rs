@@ -102,9 +102,9 @@ impl HttpClient {
             what,
         };
         let base = Url::parse(base_url).map_err(|e| bad(format!("invalid url: {e}")))?;
-        let request_timeout = Duration::from_secs_f64(transport.request_timeout_s);
+        let request_timeout = super::retry::seconds(transport.request_timeout_s);
         let mut builder = Client::builder()
-            .connect_timeout(Duration::from_secs_f64(transport.connect_timeout_s))
+            .connect_timeout(super::retry::seconds(transport.connect_timeout_s))
             .timeout(request_timeout)
             .user_agent(concat!("texpro-flow/", env!("CARGO_PKG_VERSION")));
         if is_loopback(&base) {

@@ -98,7 +98,7 @@ impl CommandMatcher {
             .stderr(stderr)
             .spawn()
             .map_err(|e| self.fail(format!("cannot start: {e}")))?;
-        let timeout = Duration::from_secs_f64(self.config.timeout_s);
+        let timeout = super::retry::seconds(self.config.timeout_s);
         let started = Instant::now();
         let status = loop {
             match child.try_wait() {

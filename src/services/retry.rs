@@ -36,7 +36,7 @@ impl RetryPolicy {
             max_retries: t.max_retries,
             base_delay: Duration::from_millis(t.retry_base_delay_ms),
             max_delay: Duration::from_millis(t.retry_max_delay_ms),
-            max_retry_after: Duration::from_secs_f64(t.max_retry_after_s),
+            max_retry_after: seconds(t.max_retry_after_s),
         }
     }
 
@@ -49,6 +49,13 @@ impl RetryPolicy {
             .with_jitter()
             .build()
     }
+}
+
+/// A non-negative number of seconds as a [`Duration`], saturating: a server
+/// may send `Retry-After: 1e300`, and `Duration::from_secs_f64` panics on
+/// what does not fit. A wait that long is longer than any honoured one.
+pub fn seconds(value: f64) -> Duration {
+    Duration::try_from_secs_f64(value).unwrap_or(Duration::MAX)
 }
 
 /// What a status code says about trying again.
@@ -98,11 +105,11 @@ pub fn retry_after(headers: &HeaderMap, now: SystemTime) -> Option<Duration> {
         && ms.is_finite()
         && ms >= 0.0
     {
-        return Some(Duration::from_secs_f64(ms / 1000.0));
+        return Some(seconds(ms / 1000.0));
     }
     let value = header_str(headers, "retry-after")?;
-    if let Ok(seconds) = value.parse::<f64>() {
-        return (seconds.is_finite() && seconds >= 0.0).then(|| Duration::from_secs_f64(seconds));
+    if let Ok(secs) = value.parse::<f64>() {
+        return (secs.is_finite() && secs >= 0.0).then(|| seconds(secs));
     }
     let date = httpdate::parse_http_date(value).ok()?;
     // A date in the past means "now".
@@ -156,6 +163,21 @@ mod tests {
             classify(400, &headers(&[("x-should-retry", "true")]), b""),
             StatusVerdict::Transient
         );
+    }
+
+    /// A server controls these headers: absurd values saturate, never panic.
+    #[test]
+    fn absurd_waits_saturate() {
+        let now = SystemTime::UNIX_EPOCH;
+        for (name, value) in [("retry-after", "1e300"), ("retry-after-ms", "1.7e308")] {
+            assert_eq!(
+                retry_after(&headers(&[(name, value)]), now),
+                Some(Duration::MAX),
+                "{name}: {value}"
+            );
+        }
+        assert_eq!(retry_after(&headers(&[("retry-after", "nan")]), now), None);
+        assert_eq!(retry_after(&headers(&[("retry-after", "-5")]), now), None);
     }
 
     #[test]

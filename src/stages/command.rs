@@ -343,7 +343,8 @@ impl StageKind for Command {
             )
         })?;
         let started = Instant::now();
-        let timeout = Duration::from_secs_f64(params.timeout_s);
+        // Saturating: `timeout_s = 1e300` means "never", not a panic.
+        let timeout = Duration::try_from_secs_f64(params.timeout_s).unwrap_or(Duration::MAX);
         let status = loop {
             match child.try_wait() {
                 Ok(Some(status)) => break status,

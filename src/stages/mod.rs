@@ -7,8 +7,8 @@
 pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
-pub mod materials_match;
 pub mod masks_segment;
+pub mod materials_match;
 pub mod references_generate;
 
 use std::sync::OnceLock;

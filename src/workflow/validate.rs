@@ -172,7 +172,7 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
     });
     if !is_identifier(&name) {
         errors.push(WorkflowError::new(
-            format!("workflow name `{name}` must be letters, digits, `_` or `-` (it names files in the cache)"),
+            format!("workflow name `{name}` must be letters, digits, `_` or `-`, at most 64 of them (it names files in the cache)"),
             header_node.and_then(|h| h.get("name")).map(|n| n.origin.clone()),
         ));
     }
@@ -266,7 +266,7 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
         if !is_identifier(&stage_name) {
             errors.push(
                 WorkflowError::new(
-                    format!("stage name `{stage_name}` must be letters, digits, `_` or `-`"),
+                    format!("stage name `{stage_name}` must be letters, digits, `_` or `-`, at most 64 of them"),
                     Some(node.origin.clone()),
                 )
                 .in_stage(&stage_name),

@@ -2,7 +2,16 @@
 //! test reads like a transcript of what a user types and sees.
 
 mod bad_inputs;
+mod concurrency;
+mod corpus;
+mod determinism;
+mod disk;
+mod fake_a1111;
+mod fuzz;
+mod harness;
+mod kill;
 mod report;
 mod runner;
+mod security;
 mod slurm;
 mod support;

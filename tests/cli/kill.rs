@@ -1,0 +1,208 @@
+//! Kill anywhere, lose nothing: a 200-item workflow is killed with SIGKILL at
+//! seeded random moments, resumed after each kill, and must end complete,
+//! `verify`-clean and byte-identical to a run that was never interrupted.
+//!
+//! Counts: 10 kills by default (CI), 40 with `TEXPRO_FULL_STRESS=1`; the issue
+//! asks for at least 20 in a row, which the full run does. The demo workflow
+//! gets the same treatment once `workflows/demo.toml` exists.
+
+use std::path::Path;
+use std::process::Stdio;
+use std::time::{Duration, Instant};
+
+use texpro_flow::util::Rng;
+
+use crate::harness::{cached_outputs, scaled};
+use crate::support::{Project, tree};
+
+const ITEMS: usize = 200;
+
+/// Three stages per item: a file, a digest of it, and a folder with a
+/// subfolder, so entries of both artefact kinds are interrupted.
+const WORKFLOW: &str = r#"
+[workflow]
+name = "kill"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "items.jsonl"
+
+[stage.a]
+kind = "command"
+params = { argv = ["sh", "-c", "printf '%s\n%s\n' \"$0\" \"$1\" > {output.r}", "{item.id}", "{item.object}"], outputs = ["r"] }
+
+[stage.b]
+kind = "command"
+inputs = { x = "a.r" }
+params = { argv = ["sh", "-c", "sha256sum < {input.x} > {output.r}"], outputs = ["r"] }
+
+[stage.c]
+kind = "command"
+inputs = { x = "b.r", y = "a.r" }
+params = { argv = ["sh", "-c", "mkdir -p {output.d}/sub && cat {input.x} {input.y} > {output.d}/sub/both && wc -c < {input.y} > {output.d}/size"], outputs = ["d"], output_types = { d = "dir" } }
+"#;
+
+fn project() -> Project {
+    let project = Project::new();
+    project.manifest("items.jsonl", ITEMS);
+    project.file("wf.toml", WORKFLOW);
+    project
+}
+
+/// How a kill loop went.
+#[derive(Debug, Default)]
+struct KillStats {
+    /// Kills that landed while the run was still going.
+    kills: usize,
+    /// Attempts that finished before their kill (not counted as kills).
+    finished_early: usize,
+}
+
+/// Starts `args` again and again, killing each with SIGKILL after a seeded
+/// random delay, until `kills` kills landed on a running process. Delays are
+/// drawn so that the kills together cover about the first 70% of `full_run`,
+/// the time of an uninterrupted run.
+fn kill_loop(
+    project: &Project,
+    args: &[&str],
+    kills: usize,
+    full_run: Duration,
+    seed: u64,
+) -> KillStats {
+    let mut rng = Rng::new(seed);
+    let mut stats = KillStats::default();
+    let window = (full_run.as_secs_f64() * 1.4 / kills as f64).max(0.05);
+    let mut attempts = 0;
+    while stats.kills < kills {
+        attempts += 1;
+        assert!(
+            attempts <= 4 * kills,
+            "only {} of {kills} kills landed in {attempts} attempts: the workflow finishes too fast",
+            stats.kills
+        );
+        let jobs = (1 + rng.below(3)).to_string();
+        let mut full_args = args.to_vec();
+        full_args.extend(["-q", "-j", jobs.as_str()]);
+        let mut child = project
+            .command(&full_args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .spawn()
+            .unwrap();
+        let delay = Duration::from_secs_f64(0.005 + rng.next_f64() * window);
+        std::thread::sleep(delay);
+        if child.try_wait().unwrap().is_some() {
+            stats.finished_early += 1;
+            continue;
+        }
+        child.kill().unwrap(); // SIGKILL
+        child.wait().unwrap();
+        stats.kills += 1;
+    }
+    stats
+}
+
+#[test]
+fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
+    let kills = scaled(10, 40);
+    let reference = project();
+    let started = Instant::now();
+    reference
+        .run(&["run", "wf.toml", "--json", "-j", "2"])
+        .success();
+    let full_run = started.elapsed();
+    let expected = cached_outputs(&reference.path("cache"), "kill");
+    assert_eq!(expected.len(), ITEMS * 3);
+
+    let project = project();
+    let stats = kill_loop(&project, &["run", "wf.toml"], kills, full_run, 20_260_101);
+    eprintln!(
+        "kill harness: {} SIGKILLs survived ({} attempts finished first), {ITEMS} items, uninterrupted run {:.2} s",
+        stats.kills,
+        stats.finished_early,
+        full_run.as_secs_f64()
+    );
+
+    let resumed = project.run(&["run", "wf.toml", "--json"]).success();
+    let (ran, cached, failed, skipped) = resumed.counts();
+    assert_eq!((failed, skipped), (0, 0));
+    assert_eq!(ran + cached, (ITEMS * 3) as u64);
+    assert!(
+        cached > 0,
+        "the interrupted runs left nothing usable behind"
+    );
+    let verify = project.run(&["verify", "wf.toml"]).success();
+    assert!(verify.stdout().contains("clean"), "{}", verify.stdout());
+    assert_eq!(
+        cached_outputs(&project.path("cache"), "kill"),
+        expected,
+        "the resumed outputs differ from an uninterrupted run"
+    );
+    let again = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(again.counts(), (0, (ITEMS * 3) as u64, 0, 0));
+
+    // What the kills left behind is garbage that gc can always remove: after
+    // it, the store is still complete and clean.
+    project.run(&["gc", "wf.toml"]).success();
+    project.run(&["verify", "wf.toml"]).success();
+    let after_gc = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(after_gc.counts().0, 0, "gc removed something the run needs");
+}
+
+/// The same for the demo workflow, once it exists: fewer kills (its stages
+/// are heavier), the same three checks.
+#[test]
+fn the_demo_workflow_killed_at_random_moments_ends_complete_and_identical() {
+    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
+    let demo = root.join("workflows/demo.toml");
+    if !demo.is_file() {
+        eprintln!(
+            "skipped: `workflows/demo.toml` does not exist yet; this test kills and resumes it once it does"
+        );
+        return;
+    }
+    let demo = demo.display().to_string();
+    let kills = scaled(3, 20);
+    let run_in = |project: &Project, extra: &[&str]| {
+        let cache = format!("workflow.cache={}", project.path("cache").display());
+        let out = format!("workflow.out={}", project.path("out").display());
+        let mut args = vec!["run", demo.as_str(), "--set", &cache, "--set", &out];
+        args.extend(extra);
+        project.run(&args)
+    };
+    let reference = Project::new();
+    let started = Instant::now();
+    run_in(&reference, &["--json"]).success();
+    let full_run = started.elapsed();
+    let name = demo_name(&reference);
+    let expected = cached_outputs(&reference.path("cache"), &name);
+
+    let project = Project::new();
+    let cache = format!("workflow.cache={}", project.path("cache").display());
+    let out = format!("workflow.out={}", project.path("out").display());
+    let args = ["run", demo.as_str(), "--set", &cache, "--set", &out];
+    let stats = kill_loop(&project, &args, kills, full_run, 7);
+    eprintln!("demo kill harness: {} SIGKILLs survived", stats.kills);
+    let resumed = run_in(&project, &["--json"]).success();
+    assert_eq!(resumed.counts().2, 0);
+    let verify = project
+        .run(&["verify", demo.as_str(), "--set", &cache])
+        .success();
+    assert!(verify.stdout().contains("clean"), "{}", verify.stdout());
+    assert_eq!(cached_outputs(&project.path("cache"), &name), expected);
+    assert_eq!(tree(&project.path("out")), tree(&reference.path("out")));
+}
+
+/// The workflow name the demo recorded its refs under.
+fn demo_name(project: &Project) -> String {
+    let refs = project.path("cache/refs");
+    let names: Vec<String> = std::fs::read_dir(&refs)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    names[0].clone()
+}
