@@ -19,11 +19,9 @@ use std::process::Command;
 
 use crate::workflow::Workflow;
 
-/// What `status`-like subcommand the report job runs.
-///
-/// SWITCH TO REPORT: set this to `"report"` once `texpro-flow report WF` exists;
-/// nothing else needs to change (the report file is named after it).
-pub const REPORT_SUBCOMMAND: &str = "status";
+/// The subcommand the final, dependent job runs: the workflow's HTML report
+/// (its stdout, the page's path, goes to a file named after it).
+pub const REPORT_SUBCOMMAND: &str = "report";
 
 /// The folder under the cache that holds the scripts, logs and reports.
 pub const SLURM_DIR: &str = "slurm";
@@ -494,8 +492,7 @@ pub fn cli(workflow: &Workflow, mut request: ArrayRequest, submit_now: bool, jso
         scripts.logs.display()
     );
     println!(
-        "{}
-  `{REPORT_SUBCOMMAND}` after the array",
+        "{}\n  `{REPORT_SUBCOMMAND}` after the array",
         scripts.report.display()
     );
     match submitted {
@@ -509,7 +506,7 @@ pub fn cli(workflow: &Workflow, mut request: ArrayRequest, submit_now: bool, jso
             );
         }
         None => println!(
-            "submit with --submit, or:\n  id=$(sbatch --parsable {}) && sbatch --dependency=afterany:$id {} $id",
+            "submit with --submit, or:\n  id=$(sbatch --parsable {}) && id=${{id%%;*}} && sbatch --dependency=afterany:$id {} $id",
             shell_quote(&scripts.array.to_string_lossy()),
             shell_quote(&scripts.report.to_string_lossy())
         ),

@@ -4,12 +4,15 @@
 //! here and add one line to [`registry`]. `texpro-flow stages` and the README's
 //! stage table are generated from this list.
 
+pub mod agent_classify;
 pub mod command;
 pub mod library_exemplars;
 pub mod masks_align;
 pub mod masks_segment;
 pub mod materials_match;
+pub mod mesh_load;
 pub mod references_generate;
+pub mod views_select;
 
 use std::sync::OnceLock;
 
@@ -21,8 +24,11 @@ pub fn registry() -> &'static Registry {
     REGISTRY.get_or_init(|| {
         Registry::new(vec![
             Box::new(Kind::<command::Command>::new()),
+            Box::new(Kind::<mesh_load::MeshLoad>::new()),
+            Box::new(Kind::<views_select::ViewsSelect>::new()),
             Box::new(Kind::<library_exemplars::LibraryExemplars>::new()),
             Box::new(Kind::<masks_align::MasksAlign>::new()),
+            Box::new(Kind::<agent_classify::AgentClassify>::new()),
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
             Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
             Box::new(Kind::<masks_segment::MasksSegment>::new()),

@@ -20,7 +20,7 @@ use serde_json::{Value, json};
 use crate::services::config::BackendConfig;
 use crate::services::{DiffusionRequest, ServiceConfig, ServiceError, codec, synthetic};
 use crate::stage::{ArtifactType, ErrorClass, Port, StageContext, StageError, StageKind};
-use crate::util::derive_seed;
+use crate::util::{Rng, derive_seed};
 
 /// The `references.generate` stage kind.
 pub struct ReferencesGenerate;
@@ -112,20 +112,12 @@ impl StageKind for ReferencesGenerate {
         })?;
         let prompt = format!("{prompt}{}", params.positive_suffix);
         let out_dir = ctx.output("references")?;
-        let seed_of = |view: usize| {
-            derive_seed(&[
-                &ctx.seed.to_le_bytes(),
-                item.id.as_bytes(),
-                b"references",
-                &(view as u64).to_le_bytes(),
-            ])
-        };
         let truth = match &config.backend {
-            BackendConfig::Synthetic(_) => {
-                return Err(StageError::new(
-                    ErrorClass::Service,
-                    "the `synthetic` diffusion backend is not built into this version yet",
-                ));
+            BackendConfig::Synthetic(synthetic_config) => {
+                let truth = synthesize(ctx, &views, synthetic_config, &out_dir, &prompt, params)?;
+                serde_json::to_value(truth).map_err(|e| {
+                    StageError::internal(format!("cannot encode the ground truth: {e}"))
+                })?
             }
             _ => {
                 let backend = crate::services::connect_diffusion(&config).map_err(service_error)?;
@@ -136,7 +128,7 @@ impl StageKind for ReferencesGenerate {
                     let request = DiffusionRequest {
                         prompt: prompt.clone(),
                         negative_prompt: params.negative_prompt.clone(),
-                        seed: seed_of(view.index),
+                        seed: seed_of(ctx, view.index),
                         normal: views.image(view.index, ViewImage::Normal)?.to_rgb8(),
                         depth: if params.depth {
                             Some(views.image(view.index, ViewImage::Depth)?.to_luma8())
@@ -174,8 +166,113 @@ impl StageKind for ReferencesGenerate {
         };
         write_json(&ctx.output("truth")?, &truth)?;
         ctx.note("backend", config.protocol());
+        if config.is_offline() {
+            ctx.note("synthetic", true);
+        }
         Ok(())
     }
+}
+
+/// The seed of view `view` of the item: every view and item draws its own stream.
+fn seed_of(ctx: &StageContext<'_>, view: usize) -> u64 {
+    derive_seed(&[
+        &ctx.seed.to_le_bytes(),
+        ctx.item_id().as_bytes(),
+        b"references",
+        &(view as u64).to_le_bytes(),
+    ])
+}
+
+/// The `synthetic` backend: renders every selected view with hidden
+/// materials and writes the references; returns the ground truth.
+fn synthesize(
+    ctx: &StageContext<'_>,
+    views: &SelectedViews,
+    config: &crate::services::config::SyntheticConfig,
+    out_dir: &Path,
+    prompt: &str,
+    params: &ReferencesParams,
+) -> Result<synthetic::GroundTruth, StageError> {
+    use crate::geometry::{Bvh, Camera};
+    use synthetic::diffusion;
+
+    let item = ctx.item()?;
+    let mesh_path = ctx.input_opt("mesh").ok_or_else(|| {
+        StageError::input(format!(
+            "item `{}`: the synthetic diffusion backend renders the mesh; wire `mesh = \"load.mesh\"`",
+            item.id
+        ))
+    })?;
+    let mesh = crate::geometry::meshfile::read_mesh_file(mesh_path)
+        .map_err(|e| StageError::input(format!("item `{}`: {e}", item.id)))?;
+    let mut library = crate::material::library::Library::embedded()
+        .map_err(|e| StageError::internal(format!("the embedded material library: {e}")))?;
+    for dir in ctx.material_dirs {
+        library = crate::material::library::Library::with_user_dir_onto(library, dir)
+            .map_err(|e| StageError::input(e.to_string()))?;
+    }
+    tracing::info!(item = %item.id, "references from the synthetic backend (offline renders, not a diffusion model)");
+    let bvh = Bvh::new(&mesh);
+    let mut rng = Rng::new(derive_seed(&[
+        &ctx.seed.to_le_bytes(),
+        item.id.as_bytes(),
+        b"references",
+        b"materials",
+    ]));
+    let materials = diffusion::choose_materials(
+        &mesh,
+        &library,
+        item.fields
+            .get("part_categories")
+            .and_then(Value::as_object),
+        &mut rng,
+    )
+    .map_err(|e| StageError::input(format!("item `{}`: {e}", item.id)))?;
+    let mut index = Vec::new();
+    let mut truths = Vec::new();
+    for view in &views.views {
+        ctx.check_cancelled()?;
+        let camera = Camera {
+            eye: view.eye.into(),
+            target: view.target.into(),
+            up: view.up.into(),
+            fov_y_deg: view.fov,
+            width: view.width,
+            height: view.height,
+        };
+        let seed = seed_of(ctx, view.index);
+        let (image, truth) = diffusion::generate(
+            &mesh,
+            &bvh,
+            &materials,
+            &camera,
+            view.index,
+            config,
+            &mut Rng::new(seed),
+        );
+        let file = reference_file(view.index);
+        write_png(&out_dir.join(&file), &codec::rgb_png(&image))?;
+        index.push(
+            json!({ "view": view.index, "file": file, "front": index.is_empty(), "seed": seed }),
+        );
+        truths.push(truth);
+    }
+    write_json(
+        &out_dir.join(INDEX),
+        &json!({
+            "backend": synthetic::LABEL,
+            "synthetic": true,
+            "note": "synthetic references: renders with hidden library materials, not a diffusion model",
+            "prompt": prompt,
+            "negative_prompt": params.negative_prompt,
+            "views": index,
+        }),
+    )?;
+    Ok(synthetic::GroundTruth {
+        backend: synthetic::LABEL.into(),
+        parts: materials.into_iter().map(|m| m.truth).collect(),
+        views: truths,
+    })
 }
 
 /// The parsed table of the stage's service.
@@ -213,7 +310,7 @@ impl Context for StageError {
 
 /// The file name of view `index`'s reference.
 pub(crate) fn reference_file(index: usize) -> String {
-    format!("view-{index:02}.png")
+    format!("view_{index}.png")
 }
 
 pub(crate) fn write_png(path: &Path, png: &[u8]) -> Result<(), StageError> {
@@ -255,6 +352,17 @@ impl ViewImage {
 #[derive(Debug, Clone, Deserialize)]
 pub(crate) struct SelectedView {
     pub index: usize,
+    pub eye: [f32; 3],
+    pub target: [f32; 3],
+    #[serde(default = "y_up")]
+    pub up: [f32; 3],
+    pub fov: f32,
+    pub width: u32,
+    pub height: u32,
+}
+
+fn y_up() -> [f32; 3] {
+    [0.0, 1.0, 0.0]
 }
 
 /// One part of the `selection` document.
@@ -306,15 +414,38 @@ impl SelectedViews {
         })
     }
 
-    /// The path of one image of view `index`.
-    pub fn path(&self, index: usize, kind: ViewImage) -> PathBuf {
-        self.dir
-            .join(format!("view-{index:02}_{}.png", kind.name()))
+    /// The path of one image of view `index`: `views.select` writes
+    /// `view-NN_{kind}.png`; the other layouts in use are accepted too
+    /// (`view_{v}/{kind}.png`, `view_{v}_{kind}.png`, `{v}/{kind}.png`,
+    /// `{v}_{kind}.png`, `{kind}_{v}.png`, `v` plain or zero-padded).
+    pub fn path(&self, index: usize, kind: ViewImage) -> Result<PathBuf, StageError> {
+        let k = kind.name();
+        let mut candidates = vec![format!("view-{index:02}_{k}.png")];
+        for v in [index.to_string(), format!("{index:02}")] {
+            candidates.extend([
+                format!("view_{v}/{k}.png"),
+                format!("view_{v}_{k}.png"),
+                format!("{v}/{k}.png"),
+                format!("{v}_{k}.png"),
+                format!("{k}_{v}.png"),
+            ]);
+        }
+        candidates
+            .iter()
+            .map(|c| self.dir.join(c))
+            .find(|p| p.is_file())
+            .ok_or_else(|| {
+                StageError::input(format!(
+                    "`{}` has no {k} image of view {index} (looked for `{}`)",
+                    self.dir.display(),
+                    candidates[..6].join("`, `")
+                ))
+            })
     }
 
     /// One image of view `index`, decoded.
     pub fn image(&self, index: usize, kind: ViewImage) -> Result<DynamicImage, StageError> {
-        let path = self.path(index, kind);
+        let path = self.path(index, kind)?;
         let bytes = std::fs::read(&path)
             .map_err(|e| StageError::io(format!("cannot read `{}`: {e}", path.display())))?;
         image::load_from_memory(&bytes)
@@ -528,7 +659,7 @@ mod tests {
         assert_eq!(normal.get_pixel(0, 0).0[2], 255 - 11);
         // The reference unit carries the front reference as generated.
         let staging = dir.path().join("staging");
-        let front_png = image::open(staging.join("references").join("view-08.png"))
+        let front_png = image::open(staging.join("references").join("view_8.png"))
             .unwrap()
             .to_rgb8();
         assert_eq!(
@@ -578,5 +709,34 @@ mod tests {
             .unwrap();
         assert_eq!(units.len(), 2, "normal + depth on the front view");
         assert_eq!(units[1]["model"], "control_v11f1p_sd15_depth");
+    }
+
+    #[test]
+    fn missing_view_images_and_prompts_are_input_errors() {
+        let dir = tempfile::tempdir().unwrap();
+        let (selection, images) = fixture::views(dir.path());
+        std::fs::remove_file(images.join("view-11_normal.png")).unwrap();
+        let views = SelectedViews::read(&selection, &images).unwrap();
+        let err = views.image(11, ViewImage::Normal).unwrap_err();
+        assert_eq!(err.class, ErrorClass::Input);
+        assert!(
+            err.message.contains("no normal image of view 11"),
+            "{}",
+            err.message
+        );
+        assert!(views.image(8, ViewImage::Normal).is_ok());
+
+        let server = fake_a1111();
+        let params = ReferencesParams {
+            prompt_field: "caption".into(),
+            ..Default::default()
+        };
+        let (_dir, result) = run_with(json!({"protocol": "a1111", "url": server.url()}), &params);
+        let err = result.unwrap_err();
+        assert_eq!(
+            err.message,
+            "item `chair` has no `caption` field (the text prompt)"
+        );
+        assert!(server.requests().is_empty());
     }
 }

@@ -6,6 +6,7 @@ mod concurrency;
 mod corpus;
 mod determinism;
 mod disk;
+mod export;
 mod fake_a1111;
 mod fuzz;
 mod harness;
