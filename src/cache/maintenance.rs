@@ -189,6 +189,7 @@ impl Store {
         let protected = self.protected_keys();
         let mut report = GcReport::default();
         self.clean_staging(now, &mut report);
+        self.clean_temp_files(now, &mut report);
 
         // Entries, with last use (mtime) and the blobs they need.
         struct Live {
@@ -300,6 +301,69 @@ impl Store {
         report
     }
 
+    /// Removes the temp files (`.tmp-*`) of atomic writes that a killed
+    /// process never renamed into place: a half-written blob can be large,
+    /// and nothing else ever names it. Only files older than [`GRACE`] go, so
+    /// a write in progress is never touched.
+    fn clean_temp_files(&self, now: SystemTime, report: &mut GcReport) {
+        let mut dirs = Vec::new();
+        for top in ["cas/sha256", "actions", "refs"] {
+            for shard in fs::read_dir(self.root().join(top))
+                .into_iter()
+                .flatten()
+                .flatten()
+            {
+                if shard.file_type().is_ok_and(|t| t.is_dir()) {
+                    dirs.push(shard.path());
+                }
+            }
+        }
+        for dir in dirs {
+            for file in fs::read_dir(&dir).into_iter().flatten().flatten() {
+                let name = file.file_name().to_string_lossy().into_owned();
+                let old = file
+                    .metadata()
+                    .and_then(|m| m.modified())
+                    .is_ok_and(|m| now.duration_since(m).unwrap_or_default() > GRACE);
+                if name.starts_with(".tmp-") && old && fs::remove_file(file.path()).is_ok() {
+                    report.temp_files_removed += 1;
+                }
+            }
+        }
+        // A lock is refreshed every few seconds while held, so one untouched
+        // for the grace period belongs to a dead process; so do the temp
+        // files locks are made from, and unfinished materialised folders.
+        let aged = |entry: &fs::DirEntry| {
+            entry
+                .metadata()
+                .and_then(|m| m.modified())
+                .is_ok_and(|m| now.duration_since(m).unwrap_or_default() > GRACE)
+        };
+        for file in fs::read_dir(self.root().join("locks"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            let name = file.file_name().to_string_lossy().into_owned();
+            let leftover =
+                name.ends_with(".lock") || (name.starts_with('.') && name.ends_with(".new"));
+            if leftover && aged(&file) && fs::remove_file(file.path()).is_ok() {
+                report.temp_files_removed += 1;
+            }
+        }
+        for dir in fs::read_dir(self.root().join("dirs"))
+            .into_iter()
+            .flatten()
+            .flatten()
+        {
+            let name = dir.file_name().to_string_lossy().into_owned();
+            let unfinished = name.starts_with(".tmp-") || name.starts_with(".stale-");
+            if unfinished && aged(&dir) && fs::remove_dir_all(dir.path()).is_ok() {
+                report.temp_files_removed += 1;
+            }
+        }
+    }
+
     fn clean_staging(&self, now: SystemTime, report: &mut GcReport) {
         for dir in fs::read_dir(self.root().join("tmp"))
             .into_iter()
@@ -326,6 +390,8 @@ pub struct GcReport {
     pub bytes_freed: u64,
     pub bytes_kept: u64,
     pub staging_removed: usize,
+    /// Temp files of interrupted writes (see `clean_temp_files`).
+    pub temp_files_removed: usize,
     /// How far over the cap the store still is (protected entries are kept).
     pub over_cap_by: u64,
 }
@@ -361,6 +427,54 @@ pub fn parse_size(text: &str) -> Result<u64, String> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// What killed writers leave behind goes once it is older than the grace
+    /// period; the same names, fresh, are kept (a writer may be at work).
+    #[test]
+    fn gc_removes_what_killed_writers_left_behind() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).unwrap();
+        let kept = store.put_bytes(b"a blob").unwrap();
+        let plant = |relative: &str, age: Duration, folder: bool| {
+            let path = dir.path().join(relative);
+            fs::create_dir_all(path.parent().unwrap()).unwrap();
+            if folder {
+                fs::create_dir_all(&path).unwrap();
+            } else {
+                fs::write(&path, b"partial").unwrap();
+            }
+            let when = SystemTime::now() - age;
+            fs::File::options()
+                .read(true)
+                .open(&path)
+                .unwrap()
+                .set_modified(when)
+                .unwrap();
+            path
+        };
+        let old = GRACE + Duration::from_secs(60);
+        let leftovers = [
+            plant("cas/sha256/ab/.tmp-half", old, false),
+            plant("actions/cd/.tmp-entry", old, false),
+            plant("refs/wf/.tmp-refs", old, false),
+            plant("locks/0123.lock", old, false),
+            plant("locks/.0123.lock.host.7.99.new", old, false),
+            plant("dirs/.tmp-folder", old, true),
+        ];
+        let fresh = [
+            plant("cas/sha256/ab/.tmp-writing", Duration::ZERO, false),
+            plant("locks/4567.lock", Duration::ZERO, false),
+        ];
+        let report = store.gc(None);
+        assert_eq!(report.temp_files_removed, leftovers.len());
+        for path in &leftovers {
+            assert!(!path.exists(), "`{}` was kept", path.display());
+        }
+        for path in &fresh {
+            assert!(path.exists(), "`{}` was removed", path.display());
+        }
+        assert_eq!(store.blob_state(&kept, 6), crate::cache::BlobState::Ok);
+    }
 
     #[test]
     fn sizes_parse() {

@@ -248,7 +248,7 @@ params = { argv = ["sh", "-c", "sleep 1; echo done > {output.r}"], outputs = ["r
 
 /// Sets the mtime of every file under `dir` `age` into the past, so `gc`'s
 /// grace period for fresh blobs does not shield anything.
-fn age_files(dir: &std::path::Path, age: Duration) {
+pub fn age_files(dir: &std::path::Path, age: Duration) {
     for entry in std::fs::read_dir(dir).into_iter().flatten().flatten() {
         let path = entry.path();
         if path.is_dir() {

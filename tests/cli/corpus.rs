@@ -84,6 +84,8 @@ path = "items.jsonl"
 [stage.a]
 kind = "command"
 params = { argv = ["sh", "-c", "echo {item.id} > {output.r}"], outputs = ["r"] }
+[stage.load]
+kind = "mesh.load"
 "#;
 
 /// A manifest through `run` (the dataset's own problems) and through the
@@ -188,15 +190,37 @@ fn load_mesh(path: &Path, options: &texpro_flow::geometry::LoadOptions) -> Strin
     }
 }
 
+/// Each mesh through `mesh.load` in a real run: the item's failure names the
+/// item, the file and the problem.
 #[test]
 fn bad_meshes_name_their_file_and_problem() {
     let cases = corpus("meshes");
     let mut failures = Vec::new();
-    let options = texpro_flow::geometry::LoadOptions::default();
     for (path, expect) in &cases {
         let name = path.file_name().unwrap().to_string_lossy().into_owned();
-        let message = load_mesh(path, &options);
+        let project = Project::new();
+        std::fs::create_dir_all(project.path("meshes")).unwrap();
+        std::fs::copy(path, project.path(&format!("meshes/{name}"))).unwrap();
+        project.file(
+            "items.jsonl",
+            &format!(
+                "{}\n",
+                serde_json::json!({"id": "m", "mesh": format!("meshes/{name}")})
+            ),
+        );
+        project.file(
+            "wf.toml",
+            "[workflow]\nname = \"meshes\"\ncache = \"cache\"\n[dataset]\nkind = \"manifest\"\npath = \"items.jsonl\"\n[stage.load]\nkind = \"mesh.load\"\n",
+        );
+        let run = project.run(&["run", "wf.toml", "--json"]);
+        let message = format!(
+            "exit {}\n{}\n{}",
+            run.code(),
+            run.summary()["failures"],
+            run.stderr()
+        );
         let mut expect = expect.clone();
+        expect.push(format!("item `m`: `{}", project.path("meshes").display()));
         expect.push(name.clone());
         failures.extend(check(&name, &message, &expect));
     }
@@ -356,4 +380,54 @@ fn bad_service_replies_name_the_service_and_problem() {
         &["`images` is empty".into()],
     ));
     finish("replies", failures, cases.len() + 2);
+}
+
+/// Numbers too large for a `Duration` (a timeout of 1e300 s from the
+/// workflow, `Retry-After: 1e300` from a server) saturate: the command runs,
+/// the service call gives up with a clear message, nothing panics.
+#[test]
+fn huge_durations_saturate_instead_of_panicking() {
+    let project = Project::new();
+    project.manifest("items.jsonl", 1);
+    project.file(
+        "wf.toml",
+        "[workflow]\nname = \"huge\"\ncache = \"cache\"\n[dataset]\nkind = \"manifest\"\npath = \"items.jsonl\"\n\
+         [stage.a]\nkind = \"command\"\nparams = { argv = [\"sh\", \"-c\", \"echo > {output.r}\"], outputs = [\"r\"], timeout_s = 1e300 }\n",
+    );
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    assert_eq!(run.counts(), (1, 0, 0, 0), "{}", run.stderr());
+
+    let server = FakeA1111::start_with_headers(|_| {
+        (
+            (503, "text/plain", b"busy".to_vec()),
+            vec![("Retry-After", "1e300".to_string())],
+        )
+    });
+    let project = Project::new();
+    write_views(&project.path("fixture"), None);
+    project.file(
+        "items.jsonl",
+        "{\"id\": \"chair\", \"prompt\": \"a chair\"}\n",
+    );
+    let wf = references_workflow(&project.path("fixture"), &server.url, None).replace(
+        "max_retries = 0\nrequest_timeout_s = 20",
+        "max_retries = 3\nrequest_timeout_s = 1e300\nconnect_timeout_s = 1e300",
+    );
+    project.file("wf.toml", &wf);
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    let message = format!("{}\n{}", run.summary()["failures"], run.stderr());
+    let failures = check(
+        "retry-after 1e300",
+        &message,
+        &[
+            "asked to retry after".into(),
+            "more than `max_retry_after_s` = 120 s".into(),
+        ],
+    );
+    assert!(failures.is_empty(), "{}", failures.join("\n"));
+    assert_eq!(
+        server.seen().len(),
+        1,
+        "it waited for nothing and gave up at once"
+    );
 }

@@ -8,8 +8,6 @@
 //! that two runs of the available pipeline stages from empty caches, with
 //! different `-j`, write byte-identical outputs.
 
-use std::path::Path;
-
 use crate::harness::cached_outputs;
 use crate::support::{Project, tree};
 
@@ -77,35 +75,43 @@ fn material_gradients_do_not_depend_on_the_thread_count() {
     }
 }
 
+/// The demo workflow (reduced in CI, see `kill::demo_args`) from two empty
+/// caches, with one and with three worker threads: every output of every
+/// stage, and everything published, byte for byte the same.
 #[test]
 fn two_runs_from_empty_caches_write_identical_outputs() {
-    // The stages available today: the per-run library exemplars, and a
-    // command chain over the built-in dataset's items.
-    let pipeline = Path::new(env!("CARGO_MANIFEST_DIR")).join("workflows/pipeline.toml");
-    let wf = format!(
-        "extends = \"{}\"\n[workflow]\nname = \"same\"\ncache = \"cache\"\nout = \"out\"\n\
-         [stage.exemplars.params]\nsize = 32\n\
-         [stage.ids]\nkind = \"command\"\nparams = {{ argv = [\"sh\", \"-c\", \"echo {{item.id}} > {{output.r}}\"], outputs = [\"r\"] }}\n",
-        pipeline.display()
-    );
+    let Some(demo) = crate::kill::demo_workflow() else {
+        return;
+    };
     let run = |jobs: &str| {
         let project = Project::new();
-        project.file("wf.toml", &wf);
-        project
-            .run(&["run", "wf.toml", "--json", "-j", jobs])
-            .success();
+        let mut args = crate::kill::demo_args(&demo, &project);
+        args.extend(["--json", "-j", jobs].map(String::from));
+        let args: Vec<&str> = args.iter().map(String::as_str).collect();
+        project.run(&args).success();
         project
     };
     let a = run("1");
     let b = run("3");
-    let outputs = cached_outputs(&a.path("cache"), "same");
-    assert!(
-        outputs
-            .keys()
-            .any(|(item, stage)| item == ".run" && stage == "exemplars"),
-        "{:?}",
-        outputs.keys().collect::<Vec<_>>()
+    let outputs = cached_outputs(&a.path("cache"), "demo");
+    let stages: std::collections::BTreeSet<&str> =
+        outputs.keys().map(|(_, stage)| stage.as_str()).collect();
+    eprintln!(
+        "determinism: {} stage outputs compared, stages {stages:?}",
+        outputs.len()
     );
-    assert_eq!(outputs, cached_outputs(&b.path("cache"), "same"));
+    assert!(
+        stages.contains("exemplars") && stages.contains("match"),
+        "{stages:?}"
+    );
+    let other = cached_outputs(&b.path("cache"), "demo");
+    for (key, files) in &outputs {
+        assert_eq!(
+            Some(files),
+            other.get(key),
+            "{key:?} differs between -j 1 and -j 3"
+        );
+    }
+    assert_eq!(outputs.len(), other.len());
     assert_eq!(tree(&a.path("out")), tree(&b.path("out")));
 }

@@ -32,6 +32,13 @@ pub struct FakeA1111 {
 
 impl FakeA1111 {
     pub fn start(reply: impl Fn(&Seen) -> Answer + Send + 'static) -> Self {
+        Self::start_with_headers(move |seen| (reply(seen), Vec::new()))
+    }
+
+    /// [`Self::start`] with extra response headers per answer.
+    pub fn start_with_headers(
+        reply: impl Fn(&Seen) -> (Answer, Vec<(&'static str, String)>) + Send + 'static,
+    ) -> Self {
         let server = Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
         let url = format!("http://{}", server.server_addr().to_ip().unwrap());
         let seen = Arc::new(Mutex::new(Vec::new()));
@@ -50,15 +57,18 @@ impl FakeA1111 {
                             .map(|h| h.value.to_string()),
                         body: serde_json::from_slice(&body).unwrap_or(serde_json::Value::Null),
                     };
-                    let (status, content_type, bytes) = reply(&record);
+                    let ((status, content_type, bytes), extra) = reply(&record);
                     seen.lock().unwrap().push(record);
                     let header =
                         tiny_http::Header::from_bytes("Content-Type", content_type).unwrap();
-                    let _ = request.respond(
-                        tiny_http::Response::from_data(bytes)
-                            .with_status_code(status)
-                            .with_header(header),
-                    );
+                    let mut response = tiny_http::Response::from_data(bytes)
+                        .with_status_code(status)
+                        .with_header(header);
+                    for (name, value) in extra {
+                        response = response
+                            .with_header(tiny_http::Header::from_bytes(name, value).unwrap());
+                    }
+                    let _ = request.respond(response);
                 }
             })
         };
@@ -117,7 +127,7 @@ pub fn image_answer(seen: &Seen, info: &serde_json::Value) -> Answer {
 pub fn write_views(dir: &Path, normal: Option<&[u8]>) {
     std::fs::create_dir_all(dir.join("views")).unwrap();
     let selection = serde_json::json!({
-        "views": [{"index": 0}],
+        "views": [{"index": 0, "eye": [0.0, 1.0, 2.5], "target": [0.0, 0.0, 0.0], "fov": 40.0, "width": 64, "height": 64}],
         "parts": [{"index": 0, "name": "seat", "mask_id": 1, "view": 0}],
     });
     std::fs::write(dir.join("selection.json"), selection.to_string()).unwrap();

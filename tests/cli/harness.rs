@@ -36,6 +36,12 @@ pub fn cached_outputs(cache: &Path, workflow: &str) -> BTreeMap<(String, String)
         .unwrap_or_else(|err| panic!("no refs in `{}`: {err}", refs.display()))
         .flatten()
         .map(|e| e.path())
+        // `.run.json` holds the per-run stages; other dot files are the
+        // temp files of writes a kill interrupted.
+        .filter(|p| {
+            let name = p.file_name().unwrap().to_string_lossy();
+            name == ".run.json" || !name.starts_with('.')
+        })
         .collect();
     files.sort();
     for file in files {

@@ -143,53 +143,105 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let again = project.run(&["run", "wf.toml", "--json"]).success();
     assert_eq!(again.counts(), (0, (ITEMS * 3) as u64, 0, 0));
 
-    // What the kills left behind is garbage that gc can always remove: after
-    // it, the store is still complete and clean.
+    // What the kills left behind (temp files of interrupted writes, staging
+    // folders, locks of dead processes, blobs no entry names) is garbage
+    // that gc removes once it is old enough; the store stays complete.
+    let leftovers = |what: &str| {
+        tree(&project.path("cache"))
+            .into_iter()
+            .filter(|(path, _)| {
+                let name = path.rsplit('/').next().unwrap_or("");
+                name.starts_with(".tmp-") || path.starts_with("locks/")
+            })
+            .map(|(path, _)| path)
+            .inspect(|path| eprintln!("{what}: {path}"))
+            .count()
+    };
+    let before = leftovers("left by the kills");
+    crate::concurrency::age_files(&project.path("cache"), Duration::from_secs(2 * 3600));
     project.run(&["gc", "wf.toml"]).success();
+    assert_eq!(leftovers("kept by gc"), 0, "of {before} leftovers");
     project.run(&["verify", "wf.toml"]).success();
     let after_gc = project.run(&["run", "wf.toml", "--json"]).success();
     assert_eq!(after_gc.counts().0, 0, "gc removed something the run needs");
 }
 
-/// The same for the demo workflow, once it exists: fewer kills (its stages
-/// are heavier), the same three checks.
+/// The run arguments of the demo workflow with its cache and out folder in
+/// `project`. By default (CI) the demo is reduced to one item at a low
+/// resolution, so that a run takes seconds in a debug build; the full demo
+/// under `TEXPRO_FULL_STRESS=1`.
+pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
+    let mut args = vec![
+        "run".to_string(),
+        demo.display().to_string(),
+        "--set".into(),
+        format!("workflow.cache={}", project.path("cache").display()),
+        "--set".into(),
+        format!("workflow.out={}", project.path("out").display()),
+    ];
+    if !crate::harness::full_stress() {
+        args.extend(
+            [
+                "--limit",
+                "1",
+                "--set",
+                "stage.views.params.resolution=128",
+                "--set",
+                "stage.exemplars.params.size=64",
+            ]
+            .map(String::from),
+        );
+    }
+    args
+}
+
+/// The demo workflow, if it exists yet.
+pub fn demo_workflow() -> Option<std::path::PathBuf> {
+    let demo = Path::new(env!("CARGO_MANIFEST_DIR")).join("workflows/demo.toml");
+    if demo.is_file() {
+        Some(demo)
+    } else {
+        eprintln!("skipped: `workflows/demo.toml` does not exist yet");
+        None
+    }
+}
+
+/// The same for the demo workflow: fewer kills (its stages are heavier), the
+/// same checks.
 #[test]
 fn the_demo_workflow_killed_at_random_moments_ends_complete_and_identical() {
-    let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let demo = root.join("workflows/demo.toml");
-    if !demo.is_file() {
-        eprintln!(
-            "skipped: `workflows/demo.toml` does not exist yet; this test kills and resumes it once it does"
-        );
+    let Some(demo) = demo_workflow() else {
         return;
-    }
-    let demo = demo.display().to_string();
-    let kills = scaled(3, 20);
-    let run_in = |project: &Project, extra: &[&str]| {
-        let cache = format!("workflow.cache={}", project.path("cache").display());
-        let out = format!("workflow.out={}", project.path("out").display());
-        let mut args = vec!["run", demo.as_str(), "--set", &cache, "--set", &out];
-        args.extend(extra);
-        project.run(&args)
     };
+    let kills = scaled(3, 20);
     let reference = Project::new();
+    let args = demo_args(&demo, &reference);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let started = Instant::now();
-    run_in(&reference, &["--json"]).success();
+    let mut json = args.clone();
+    json.push("--json");
+    reference.run(&json).success();
     let full_run = started.elapsed();
     let name = demo_name(&reference);
     let expected = cached_outputs(&reference.path("cache"), &name);
 
     let project = Project::new();
-    let cache = format!("workflow.cache={}", project.path("cache").display());
-    let out = format!("workflow.out={}", project.path("out").display());
-    let args = ["run", demo.as_str(), "--set", &cache, "--set", &out];
+    let args = demo_args(&demo, &project);
+    let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let stats = kill_loop(&project, &args, kills, full_run, 7);
-    eprintln!("demo kill harness: {} SIGKILLs survived", stats.kills);
-    let resumed = run_in(&project, &["--json"]).success();
+    eprintln!(
+        "demo kill harness: {} SIGKILLs survived ({} attempts finished first), uninterrupted run {:.1} s",
+        stats.kills,
+        stats.finished_early,
+        full_run.as_secs_f64()
+    );
+    let mut json = args.clone();
+    json.push("--json");
+    let resumed = project.run(&json).success();
     assert_eq!(resumed.counts().2, 0);
-    let verify = project
-        .run(&["verify", demo.as_str(), "--set", &cache])
-        .success();
+    let mut verify = vec!["verify"];
+    verify.extend(&args[1..6]);
+    let verify = project.run(&verify).success();
     assert!(verify.stdout().contains("clean"), "{}", verify.stdout());
     assert_eq!(cached_outputs(&project.path("cache"), &name), expected);
     assert_eq!(tree(&project.path("out")), tree(&reference.path("out")));
