@@ -31,7 +31,14 @@ pub fn parse_gltf(bytes: &[u8], path: &Path) -> Result<SourceMesh, GeometryError
         path: path.to_owned(),
         reason,
     };
-    let gltf = gltf::Gltf::from_slice(bytes).map_err(|e| error(e.to_string()))?;
+    let unchecked =
+        gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| error(e.to_string()))?;
+    check_attribute_accessors(unchecked.document.as_json()).map_err(error)?;
+    let gltf = gltf::Gltf {
+        document: gltf::Document::from_json(unchecked.document.into_json())
+            .map_err(|e| error(e.to_string()))?,
+        blob: unchecked.blob,
+    };
     let base = path.parent().unwrap_or(Path::new(""));
     let buffers = gltf::import_buffers(&gltf.document, Some(base), gltf.blob.clone())
         .map_err(|e| error(format!("cannot load buffers: {e}")))?;
@@ -68,6 +75,29 @@ pub fn parse_gltf(bytes: &[u8], path: &Path) -> Result<SourceMesh, GeometryError
     mesh.material_info = reader.material_info;
     mesh.group_names = reader.groups.names;
     Ok(mesh)
+}
+
+/// Refuses a primitive attribute that names an accessor the file does not
+/// have. gltf-json 1.4's validator looks up the POSITION accessor before it
+/// checks the index and panics on such a file (found by fuzzing), so this
+/// runs before the validator.
+fn check_attribute_accessors(root: &gltf::json::Root) -> Result<(), String> {
+    let count = root.accessors.len();
+    for (m, mesh) in root.meshes.iter().enumerate() {
+        for (p, primitive) in mesh.primitives.iter().enumerate() {
+            if let Some(index) = primitive
+                .attributes
+                .values()
+                .map(|i| i.value())
+                .find(|&i| i >= count)
+            {
+                return Err(format!(
+                    "invalid glTF: meshes[{m}].primitives[{p}] has an attribute in accessor {index}, but the file has {count} accessors"
+                ));
+            }
+        }
+    }
+    Ok(())
 }
 
 struct Reader<'a> {
