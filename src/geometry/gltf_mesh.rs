@@ -31,6 +31,7 @@ pub fn parse_gltf(bytes: &[u8], path: &Path) -> Result<SourceMesh, GeometryError
         path: path.to_owned(),
         reason,
     };
+    check_glb_header(bytes).map_err(error)?;
     let unchecked =
         gltf::Gltf::from_slice_without_validation(bytes).map_err(|e| error(e.to_string()))?;
     check_attribute_accessors(unchecked.document.as_json()).map_err(error)?;
@@ -75,6 +76,24 @@ pub fn parse_gltf(bytes: &[u8], path: &Path) -> Result<SourceMesh, GeometryError
     mesh.material_info = reader.material_info;
     mesh.group_names = reader.groups.names;
     Ok(mesh)
+}
+
+/// Refuses a GLB whose header declares a total length shorter than the
+/// 12-byte header itself: gltf 1.4 subtracts the two unchecked, which
+/// overflows (a panic in debug builds; found by fuzzing).
+fn check_glb_header(bytes: &[u8]) -> Result<(), String> {
+    const HEADER: u32 = 12;
+    if let Some(length) = bytes
+        .strip_prefix(b"glTF")
+        .and_then(|rest| rest.get(4..8))
+        .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
+        && length < HEADER
+    {
+        return Err(format!(
+            "the GLB header declares a total length of {length} bytes, less than the {HEADER}-byte header"
+        ));
+    }
+    Ok(())
 }
 
 /// Refuses a primitive attribute that names an accessor the file does not

@@ -431,3 +431,97 @@ fn huge_durations_saturate_instead_of_panicking() {
         "it waited for nothing and gave up at once"
     );
 }
+
+/// The agent stage through the real CLI, against a chat server whose every
+/// reply is unusable (empty, chatty, categories not in the list, cut off,
+/// markup, a megabyte of rambling): the run still succeeds, each part falls
+/// back to the vote with the problems recorded, and the report escapes what
+/// the server said.
+#[test]
+fn unusable_agent_replies_fall_back_and_are_recorded() {
+    let Some(_) = crate::kill::demo_workflow() else {
+        return;
+    };
+    let replies: Vec<String> = vec![
+        String::new(),
+        "I am sorry, I cannot see the image.".into(),
+        "{\"part\": \"seat\", \"categories\": [\"plutonium\", \"unobtainium\"]}".into(),
+        "{\"part\": \"seat\", \"categor".into(),
+        "<script>alert('agent')</script>".into(),
+        "the light is warm and the seat is nice; ".repeat(25_000),
+    ];
+    let calls = std::sync::Arc::new(std::sync::atomic::AtomicUsize::new(0));
+    let server = {
+        let calls = calls.clone();
+        FakeA1111::start(move |_| {
+            let n = calls.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+            let content = &replies[n % replies.len()];
+            let body = serde_json::json!({
+                "id": "chatcmpl-1", "object": "chat.completion", "model": "test-model",
+                "choices": [{"index": 0, "finish_reason": "stop",
+                             "message": {"role": "assistant", "content": content}}],
+                "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15},
+            });
+            (200, "application/json", body.to_string().into_bytes())
+        })
+    };
+    let project = Project::new();
+    let pipeline = Path::new(env!("CARGO_MANIFEST_DIR")).join("workflows/pipeline.toml");
+    project.file(
+        "wf.toml",
+        &format!(
+            "extends = \"{}\"\n[workflow]\nname = \"agent\"\ncache = \"cache\"\nout = \"out\"\n\
+             [services.agent]\nprotocol = \"openai-chat\"\nurl = \"{}/v1\"\nmodel = \"test-model\"\nmax_retries = 0\n",
+            pipeline.display(),
+            server.url
+        ),
+    );
+    let run = project.run(&[
+        "run",
+        "wf.toml",
+        "--json",
+        "--until",
+        "agent",
+        "--limit",
+        "1",
+        "--set",
+        "stage.views.params.resolution=128",
+        "--set",
+        "stage.exemplars.params.size=64",
+    ]);
+    assert_eq!(run.code(), 0, "{}", run.stderr());
+    assert!(
+        calls.load(std::sync::atomic::Ordering::SeqCst) >= 2,
+        "the agent was not asked"
+    );
+    let outputs = crate::harness::cached_outputs(&project.path("cache"), "agent");
+    let (_, answers) = outputs
+        .iter()
+        .find(|((_, stage), _)| stage == "agent")
+        .expect("an agent entry");
+    let answers: serde_json::Value = serde_json::from_slice(&answers["answers"]).unwrap();
+    let parts = answers["parts"].as_array().unwrap();
+    assert!(!parts.is_empty());
+    let mut fell_back = 0;
+    for part in parts {
+        let source = part["source"].as_str().unwrap();
+        assert!(source == "fallback" || source == "unseen", "{part}");
+        if source == "fallback" {
+            fell_back += 1;
+            let problems = part["problems"].to_string();
+            assert!(
+                problems.contains("the model returned no content")
+                    || problems.contains("names no category from the list"),
+                "{problems}"
+            );
+            assert!(!part["categories"].as_array().unwrap().is_empty(), "{part}");
+        }
+    }
+    assert!(fell_back > 0, "{answers}");
+    project.run(&["report", "wf.toml"]).success();
+    let html = std::fs::read_to_string(project.path("out/report/index.html")).unwrap();
+    assert!(
+        !html.contains("<script"),
+        "unescaped markup from the agent in the report"
+    );
+}
