@@ -96,10 +96,6 @@ impl StageKind for ReferencesGenerate {
         vec![params.prompt_field.clone(), "part_categories".into()]
     }
 
-    fn publish(_params: &ReferencesParams) -> Vec<String> {
-        vec!["references".into()]
-    }
-
     fn run(params: &ReferencesParams, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
         let item = ctx.item()?;
         let config = service_config(ctx)?;

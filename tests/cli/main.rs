@@ -4,5 +4,6 @@
 mod bad_inputs;
 mod report;
 mod runner;
+mod services;
 mod slurm;
 mod support;

@@ -1,0 +1,240 @@
+//! Services through the CLI: a workflow whose `references` stage calls an
+//! A1111 server on loopback with an API key. The key must appear nowhere the
+//! run writes (cache, out folder, ledger, stdout, stderr), even when the
+//! server echoes it in an error; a rerun is cached; switching the service's
+//! protocol changes the key.
+
+use std::io::Read;
+use std::path::Path;
+
+use base64::Engine as _;
+use base64::engine::general_purpose::STANDARD;
+
+use crate::support::{Project, tree};
+
+const SECRET: &str = "sk-texpro-test-SECRET-5f1e9a77c0d2";
+const KEY_VAR: &str = "TEXPRO_TEST_DIFFUSION_KEY";
+
+/// A one-shot A1111 stand-in: answers a ramp of the requested size, except
+/// for prompts containing `REJECT`, which get a 401 that echoes the key it
+/// was sent (as careless servers do).
+fn a1111_server() -> (
+    String,
+    std::thread::JoinHandle<()>,
+    std::sync::Arc<tiny_http::Server>,
+) {
+    let server = std::sync::Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
+    let url = format!("http://{}", server.server_addr().to_ip().unwrap());
+    let handle = {
+        let server = server.clone();
+        std::thread::spawn(move || {
+            for mut request in server.incoming_requests() {
+                let auth = request
+                    .headers()
+                    .iter()
+                    .find(|h| h.field.equiv("Authorization"))
+                    .map(|h| h.value.to_string())
+                    .unwrap_or_default();
+                let mut body = String::new();
+                request.as_reader().read_to_string(&mut body).unwrap();
+                let json: serde_json::Value = serde_json::from_str(&body).unwrap_or_default();
+                let response = if json["prompt"].as_str().unwrap_or("").contains("REJECT") {
+                    tiny_http::Response::from_string(format!(
+                        "{{\"detail\": \"invalid credentials: {auth}\"}}"
+                    ))
+                    .with_status_code(401)
+                } else {
+                    let (w, h) = (
+                        json["width"].as_u64().unwrap() as u32,
+                        json["height"].as_u64().unwrap() as u32,
+                    );
+                    let image =
+                        image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 99]));
+                    let mut png = std::io::Cursor::new(Vec::new());
+                    image.write_to(&mut png, image::ImageFormat::Png).unwrap();
+                    let answer = serde_json::json!({"images": [STANDARD.encode(png.into_inner())], "info": "{}"});
+                    tiny_http::Response::from_string(answer.to_string()).with_status_code(200)
+                };
+                let _ = request.respond(response);
+            }
+        })
+    };
+    (url, handle, server)
+}
+
+/// `views.select`'s outputs for two views, written by a `command` stage.
+fn write_views(project: &Project) {
+    let dir = project.path("fixture/views");
+    std::fs::create_dir_all(&dir).unwrap();
+    for view in [8usize, 11] {
+        let normal = image::RgbImage::from_fn(32, 32, |x, y| {
+            image::Rgb([(x * 8) as u8, (y * 8) as u8, 200])
+        });
+        normal
+            .save(dir.join(format!("view-{view:02}_normal.png")))
+            .unwrap();
+    }
+    let camera = |index: usize| {
+        serde_json::json!({"index": index, "eye": [0.0, 1.0, 2.5], "target": [0.0, 0.0, 0.0],
+                           "up": [0.0, 1.0, 0.0], "fov": 40.0, "width": 32, "height": 32})
+    };
+    let selection = serde_json::json!({
+        "views": [camera(8), camera(11)],
+        "parts": [{"index": 0, "mask_id": 1, "name": "seat", "view": 8}],
+    });
+    project.file("fixture/selection.json", &selection.to_string());
+}
+
+fn workflow(project: &Project, url: &str) {
+    let fixture = project.path("fixture");
+    project.file(
+        "items.jsonl",
+        "{\"id\": \"good\", \"prompt\": \"a walnut chair\"}\n{\"id\": \"bad\", \"prompt\": \"REJECT this chair\"}\n",
+    );
+    project.file(
+        "wf.toml",
+        &format!(
+            r#"
+[workflow]
+name = "secrets"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "items.jsonl"
+
+[services.diffusion]
+protocol = "a1111"
+url = "{url}"
+checkpoint = "sd15.safetensors"
+api_key_env = "{KEY_VAR}"
+max_retries = 0
+
+[stage.views]
+kind = "command"
+params = {{ argv = ["sh", "-c", "cp {fixture}/selection.json \"$1\" && cp {fixture}/views/*.png \"$2\"/", "sh", "{{output.selection}}", "{{output.views}}"], outputs = ["selection", "views"], output_types = {{ selection = "json", views = "images" }} }}
+
+[stage.references]
+kind = "references.generate"
+inputs = {{ selection = "views.selection", views = "views.views" }}
+service = "diffusion"
+"#,
+            fixture = fixture.display()
+        ),
+    );
+}
+
+fn contains(haystack: &[u8], needle: &str) -> bool {
+    haystack
+        .windows(needle.len())
+        .any(|w| w == needle.as_bytes())
+}
+
+fn assert_no_secret(dir: &Path, what: &str) {
+    for (file, bytes) in tree(dir) {
+        assert!(
+            !contains(&bytes, SECRET),
+            "the key leaked into {what} `{file}`"
+        );
+        assert!(
+            !contains(&bytes, &SECRET[10..]),
+            "part of the key leaked into {what} `{file}`"
+        );
+    }
+}
+
+#[test]
+fn the_api_key_never_reaches_the_cache_the_outputs_or_the_logs() {
+    let project = Project::new();
+    let (url, _thread, _server) = a1111_server();
+    write_views(&project);
+    workflow(&project, &url);
+
+    let run = project
+        .command(&["run", "wf.toml", "--json"])
+        .env(KEY_VAR, SECRET)
+        .output()
+        .unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&run.stdout),
+        String::from_utf8_lossy(&run.stderr),
+    );
+    assert!(
+        !stdout.contains(SECRET) && !stderr.contains(SECRET),
+        "stdout:\n{stdout}\nstderr:\n{stderr}"
+    );
+    // `views` ran once (its key does not depend on the item) and `references`
+    // ran for `good`; `bad` failed there with the server's words, key redacted.
+    let summary: serde_json::Value = serde_json::from_str(stdout.lines().last().unwrap()).unwrap();
+    assert_eq!(
+        (
+            summary["ran"].as_u64(),
+            summary["cached"].as_u64(),
+            summary["failed"].as_u64()
+        ),
+        (Some(2), Some(1), Some(1)),
+        "{stdout}\n{stderr}"
+    );
+    let error = summary["failures"][0]["error"].as_str().unwrap();
+    assert!(
+        error.contains("http 401") && error.contains("Bearer [redacted]"),
+        "{error}"
+    );
+    assert_no_secret(&project.path("cache"), "the cache");
+    assert_no_secret(&project.path("out"), "the out folder");
+    let shown = project
+        .run(&["show", "wf.toml", "--item", "good", "--stage", "references"])
+        .success();
+    assert!(shown.stdout().contains("references"), "{}", shown.stdout());
+
+    // Without the key the stage fails before sending, naming the variable.
+    let run = project.run(&["run", "wf.toml", "--json", "--items", "bad"]);
+    let summary = run.summary();
+    assert!(
+        summary["failures"][0]["error"]
+            .as_str()
+            .unwrap()
+            .contains(KEY_VAR),
+        "{summary}"
+    );
+
+    // A rerun with the key is cached for `good`; another protocol changes the key.
+    let rerun = project
+        .command(&["run", "wf.toml", "--json", "--items", "good"])
+        .env(KEY_VAR, SECRET)
+        .output()
+        .unwrap();
+    let summary: serde_json::Value = serde_json::from_str(
+        String::from_utf8_lossy(&rerun.stdout)
+            .lines()
+            .last()
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(
+        (summary["ran"].as_u64(), summary["cached"].as_u64()),
+        (Some(0), Some(2)),
+        "{summary}"
+    );
+    let plan = project
+        .run(&[
+            "plan",
+            "wf.toml",
+            "--items",
+            "good",
+            "--service",
+            "diffusion=synthetic",
+        ])
+        .success();
+    assert!(
+        plan.stdout().contains("run     good / references"),
+        "{}",
+        plan.stdout()
+    );
+    assert!(
+        plan.stdout().contains("cached  good / views"),
+        "{}",
+        plan.stdout()
+    );
+}
