@@ -4,7 +4,6 @@
 //! server echoes it in an error; a rerun is cached; switching the service's
 //! protocol changes the key.
 
-use std::io::Read;
 use std::path::Path;
 
 use base64::Engine as _;
