@@ -310,7 +310,7 @@ fn submit_queues_the_array_then_a_report_after_it() {
     assert_eq!(json["report_job"], "102");
     let array = json["array_script"].as_str().unwrap();
     let report_script = json["report_script"].as_str().unwrap();
-    let report = project.path("cache/slurm/t-status-101.txt");
+    let report = project.path("cache/slurm/t-report-101.txt");
     assert_eq!(json["report"].as_str(), report.to_str());
     assert_eq!(
         lines(&project.path("bin/calls")),
@@ -329,10 +329,14 @@ fn submit_queues_the_array_then_a_report_after_it() {
         .output()
         .unwrap();
     assert!(status.status.success(), "{status:?}");
-    let written = std::fs::read_to_string(&report).expect("the report file");
-    let direct = project.run(&["status", "wf.toml"]).success().stdout();
-    assert_eq!(written, direct);
-    assert!(written.contains("4 run(s) recorded"), "{written}");
+    let written = std::fs::read_to_string(&report).expect("the report job's output");
+    assert!(written.contains("index.html (40 items"), "{written}");
+    let page =
+        std::fs::read_to_string(project.path("out/report/index.html")).expect("the HTML report");
+    assert!(
+        page.contains("<th>runs recorded</th><td>4</td>"),
+        "the report sees all four shards' ledgers"
+    );
     assert_each_item_once(&project);
 }
 
@@ -476,7 +480,9 @@ fn a_real_slurm_array_completes_every_item_once_and_a_resubmission_runs_nothing(
     assert_eq!(job_state(&report_job), "COMPLETED");
     assert_each_item_once(&project);
     let written = std::fs::read_to_string(&report).expect("the report job wrote its file");
-    assert!(written.contains("4 run(s) recorded"), "{written}");
+    assert!(written.contains("index.html (40 items"), "{written}");
+    let page = std::fs::read_to_string(project.path("out/report/index.html")).expect("the HTML report");
+    assert!(page.contains("<th>runs recorded</th><td>4</td>"), "the report sees all four shards' ledgers");
     for index in 0..TASKS {
         let log = project.path(&format!("cache/slurm/logs/texpro-t-{array}_{index}.out"));
         assert!(log.exists(), "no task log `{}`", log.display());
@@ -487,4 +493,53 @@ fn a_real_slurm_array_completes_every_item_once_and_a_resubmission_runs_nothing(
     wait_for_jobs(&format!("{again},{again_report}"), Duration::from_secs(180));
     assert_only_cached_since(&project, &before);
     assert_each_item_once(&project);
+}
+
+/// Four shards started together all need the per-run `exemplars` stage: one
+/// computes it under its key's lock, the other three wait and read its entry.
+#[test]
+fn a_per_run_stage_is_computed_once_across_concurrent_shards() {
+    let project = Project::new();
+    project.manifest("items.jsonl", 8);
+    project.file(
+        "wf.toml",
+        r#"
+[workflow]
+name = "t"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "items.jsonl"
+
+[stage.exemplars]
+kind = "library.exemplars"
+params = { size = 16, categories = ["bricks"] }
+
+[stage.each]
+kind = "command"
+params = { argv = ["sh", "-c", "echo {item.id} > {output.r}"], outputs = ["r"] }
+"#,
+    );
+    let mut shards: Vec<Child> = (0..TASKS)
+        .map(|i| {
+            project
+                .command(&["run", "wf.toml", "-q", "--shard", &format!("{i}/{TASKS}")])
+                .spawn()
+                .expect("the binary runs")
+        })
+        .collect();
+    wait_all(&mut shards, Duration::from_secs(60));
+    let mut events = Vec::new();
+    for ledger in ledgers(&project) {
+        for line in lines(&ledger) {
+            let event: serde_json::Value = serde_json::from_str(&line).expect("ledger JSON");
+            if event["stage"] == "exemplars" && event["event"] != "started" {
+                events.push(event["event"].as_str().unwrap_or("").to_string());
+            }
+        }
+    }
+    events.sort();
+    assert_eq!(events, ["cached", "cached", "cached", "ran"]);
 }
