@@ -67,7 +67,7 @@ impl StageKind for MasksSegment {
     type Params = SegmentParams;
 
     const KIND: &'static str = "masks.segment";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Segments every part in the reference images with a matcher service, using the view's white render and the part's rendered mask as the in-context example. The `synthetic` matcher warps the rendered mask by the synthetic ground truth and adds noise.";
     const SERVICE: Option<&'static str> = Some("matcher");
 

@@ -34,8 +34,10 @@ pub const BACKGROUND: Rgb<u8> = Rgb([200, 200, 200]);
 /// Side of the evaluated material maps.
 pub const MAP_SIZE: usize = 256;
 
-/// Standard deviation of the jitter of normalised material parameters.
-const PARAM_JITTER: f64 = 0.05;
+/// Standard deviation of the jitter of normalised material parameters. The
+/// components of a colour move together (see [`jitter_params`]), so the jitter
+/// changes how light or dark a material is, not its hue.
+const PARAM_JITTER: f64 = 0.04;
 
 /// Shadow-ray samples per light, as a square grid.
 const LIGHT_GRID: u32 = 2;
@@ -84,11 +86,7 @@ pub fn choose_materials(
             let entries: Vec<_> = library.in_category(&category).collect();
             let entry = entries[rng.below(entries.len() as u64) as usize];
             let mut graph = entry.graph.clone();
-            let params: Vec<f32> = graph
-                .params()
-                .iter()
-                .map(|&p| (f64::from(p) + PARAM_JITTER * rng.normal()).clamp(0.0, 1.0) as f32)
-                .collect();
+            let params = jitter_params(&graph, rng);
             graph
                 .set_params(&params)
                 .map_err(|e| format!("material `{}`: {e}", graph.meta.name))?;
@@ -103,6 +101,34 @@ pub fn choose_materials(
                 maps: graph.evaluate(MAP_SIZE),
                 uv_scale,
             })
+        })
+        .collect()
+}
+
+/// The graph's normalised parameters, each moved by a normal jitter; the
+/// components `name[k]` of one vector parameter share their jitter.
+fn jitter_params(graph: &crate::material::graph::Graph, rng: &mut Rng) -> Vec<f32> {
+    let mut shared: Vec<(String, f64)> = Vec::new();
+    graph
+        .params()
+        .iter()
+        .zip(graph.param_info())
+        .map(|(&p, info)| {
+            let base = info
+                .name
+                .split('[')
+                .next()
+                .unwrap_or(&info.name)
+                .to_string();
+            let delta = match shared.iter().find(|(name, _)| *name == base) {
+                Some((_, d)) => *d,
+                None => {
+                    let d = PARAM_JITTER * rng.normal();
+                    shared.push((base, d));
+                    d
+                }
+            };
+            (f64::from(p) + delta).clamp(0.0, 1.0) as f32
         })
         .collect()
 }
