@@ -237,3 +237,137 @@ fn the_api_key_never_reaches_the_cache_the_outputs_or_the_logs() {
         plan.stdout()
     );
 }
+
+/// The shared Sweet Home 3D models (`TEXPRO_TEST_DATA` or `shared/data` above the crate).
+fn sweethome3d() -> std::path::PathBuf {
+    let relative = "sweethome3d/blendswap-cc-0";
+    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
+        return std::path::PathBuf::from(dir).join(relative);
+    }
+    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .map(|a| a.join("shared/data").join(relative))
+        .find(|p| p.is_dir())
+        .expect("shared/data/sweethome3d (or set TEXPRO_TEST_DATA)")
+}
+
+#[test]
+fn the_synthetic_backends_give_every_part_a_reference_and_a_noisy_mask() {
+    let project = Project::new();
+    let model = sweethome3d().join("chairWithCushion");
+    for file in ["chairWithCushion.obj", "chairWithCushion.mtl"] {
+        std::fs::copy(model.join(file), project.path(file)).unwrap();
+    }
+    project.file("items.jsonl", "{\"id\": \"chair\", \"mesh\": \"chairWithCushion.obj\", \"prompt\": \"a wooden chair with a cushion\"}\n");
+    project.file(
+        "wf.toml",
+        r#"
+[workflow]
+name = "synthetic"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "items.jsonl"
+
+[services.diffusion]
+protocol = "synthetic"
+
+[services.matcher]
+protocol = "synthetic"
+
+[stage.load]
+kind = "mesh.load"
+
+[stage.views]
+kind = "views.select"
+inputs = { mesh = "load.mesh" }
+params = { resolution = 128, threshold = 50, white_samples = 2 }
+
+[stage.references]
+kind = "references.generate"
+service = "diffusion"
+inputs = { selection = "views.selection", views = "views.views", mesh = "load.mesh" }
+
+[stage.segment]
+kind = "masks.segment"
+service = "matcher"
+inputs = { selection = "views.selection", views = "views.views", references = "references.references", truth = "references.truth" }
+"#,
+    );
+    let run = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(run.counts(), (4, 0, 0, 0));
+    let path_of = |stage: &str, output: &str| -> std::path::PathBuf {
+        let shown = project
+            .run(&["show", "wf.toml", "--item", "chair", "--stage", stage])
+            .success();
+        let line = shown
+            .stdout()
+            .lines()
+            .find(|l| l.starts_with(output))
+            .unwrap()
+            .to_string();
+        std::path::PathBuf::from(line.split('\t').nth(1).unwrap().trim())
+    };
+    let selection: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(path_of("views", "selection")).unwrap())
+            .unwrap();
+    let references = path_of("references", "references");
+    let masks = path_of("segment", "masks");
+    let index: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(masks.join("masks.json")).unwrap()).unwrap();
+    assert_eq!(index["synthetic"], true);
+    let refs: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(references.join("references.json")).unwrap())
+            .unwrap();
+    assert_eq!(refs["synthetic"], true);
+    for part in selection["parts"].as_array().unwrap() {
+        let (k, view) = (
+            part["index"].as_u64().unwrap(),
+            part["view"].as_u64().unwrap(),
+        );
+        assert!(
+            references.join(format!("view_{view}.png")).is_file(),
+            "{part}"
+        );
+        let entry = index["masks"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|m| m["part"] == k && m["view"] == view)
+            .unwrap_or_else(|| panic!("no mask for {part}"));
+        assert!(masks.join(entry["file"].as_str().unwrap()).is_file());
+        // Noisy: the matched mask is not the rendered one.
+        assert_ne!(entry["matched_pixels"], entry["rendered_pixels"], "{entry}");
+    }
+    let truth = path_of("references", "truth");
+    let truth: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(truth).unwrap()).unwrap();
+    assert_eq!(truth["backend"], "synthetic");
+    assert_eq!(
+        truth["parts"].as_array().unwrap().len(),
+        selection["parts"].as_array().unwrap().len()
+    );
+
+    let rerun = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(rerun.counts(), (0, 4, 0, 0));
+    let plan = project
+        .run(&["plan", "wf.toml", "--service", "diffusion=comfyui"])
+        .success();
+    assert!(
+        plan.stdout().contains("run     chair / references"),
+        "{}",
+        plan.stdout()
+    );
+    assert!(
+        plan.stdout().contains("run     chair / segment"),
+        "{}",
+        plan.stdout()
+    );
+    assert!(
+        plan.stdout().contains("cached  chair / views"),
+        "{}",
+        plan.stdout()
+    );
+}
