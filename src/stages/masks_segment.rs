@@ -232,6 +232,7 @@ impl StageKind for MasksSegment {
             }
         }
         let synthetic = config.is_offline();
+        let calls = index.len() as u64;
         write_json(
             &out_dir.join(INDEX),
             &json!({
@@ -243,6 +244,8 @@ impl StageKind for MasksSegment {
         ctx.note("backend", config.protocol());
         if synthetic {
             ctx.note("synthetic", true);
+        } else {
+            ctx.usage.calls += calls;
         }
         Ok(())
     }

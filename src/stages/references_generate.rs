@@ -146,6 +146,7 @@ impl StageKind for ReferencesGenerate {
                         "info": output.info,
                     }));
                     front.get_or_insert(output.image);
+                    ctx.usage.calls += 1;
                 }
                 write_json(
                     &out_dir.join(INDEX),
