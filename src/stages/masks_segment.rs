@@ -67,7 +67,7 @@ impl StageKind for MasksSegment {
     type Params = SegmentParams;
 
     const KIND: &'static str = "masks.segment";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Segments every part in the reference images with a matcher service, using the view's white render and the part's rendered mask as the in-context example. The `synthetic` matcher warps the rendered mask by the synthetic ground truth and adds noise.";
     const SERVICE: Option<&'static str> = Some("matcher");
 
@@ -232,6 +232,7 @@ impl StageKind for MasksSegment {
             }
         }
         let synthetic = config.is_offline();
+        let calls = index.len() as u64;
         write_json(
             &out_dir.join(INDEX),
             &json!({
@@ -243,6 +244,8 @@ impl StageKind for MasksSegment {
         ctx.note("backend", config.protocol());
         if synthetic {
             ctx.note("synthetic", true);
+        } else {
+            ctx.usage.calls += calls;
         }
         Ok(())
     }

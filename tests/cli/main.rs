@@ -14,5 +14,6 @@ mod kill;
 mod report;
 mod runner;
 mod security;
+mod services;
 mod slurm;
 mod support;
