@@ -67,7 +67,7 @@ impl SweetHome3d {
             return Err(DatasetError::MissingRoot {
                 path: root.clone(),
                 hint: format!(
-                    "install Debian's furniture libraries with `apt-get install sweethome3d-furniture` (they go to `{DEBIAN_FURNITURE}`), or point `root` at a folder of `.sh3f` files"
+                    "install Debian's furniture libraries with `apt-get install sweethome3d-furniture` (they go to `{DEBIAN_FURNITURE}`), or set SWEETHOME3D_ROOT (or `root`) to a folder of `.sh3f` files"
                 ),
             });
         }

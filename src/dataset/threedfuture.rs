@@ -1,6 +1,13 @@
 //! The `3dfuture` dataset: the 3D-FUTURE layout, a `model_info.json` array of
 //! `{model_id, super-category, category, style, theme, material}` and meshes at
 //! `<root>/<model_id>/normalized_model.obj` (or `raw_model.obj` when configured).
+//!
+//! Checked against loaders of the released `3D-FUTURE-model` folder (ATISS's
+//! `ThreedFutureDataset` and its derivatives): `model_info.json` is a JSON
+//! array of records keyed `model_id`, `super-category`, `category`, `style`,
+//! `theme`, `material`, where any but `model_id` may be `null`; each model's
+//! folder holds `raw_model.obj`, `normalized_model.obj`, `model.mtl` and
+//! `texture.png`. Records whose mesh is missing are reported and skipped.
 
 use std::path::{Path, PathBuf};
 
@@ -86,7 +93,7 @@ impl Dataset for ThreeDFuture {
         if !root.is_dir() {
             return Err(missing_root(
                 root,
-                "request 3D-FUTURE (3D-FUTURE-model) from the dataset's official page, unpack it, and set `root` (or TEXPRO_3DFUTURE) to the folder that holds `model_info.json`",
+                "apply for 3D-FUTURE on its official page (tianchi.aliyun.com/specials/promotion/alibaba-3d-scene-dataset), unzip `3D-FUTURE-model.zip`, and set THREEDFUTURE_ROOT (or `root`) to the `3D-FUTURE-model` folder, which holds `model_info.json` and one folder per model",
             ));
         }
         let info = root.join(&self.config.info);

@@ -75,7 +75,14 @@ pub(crate) const PROTOCOLS: &[(&str, &[&str])] = &[
 ];
 
 /// Keys of `[dataset]` that hold paths, resolved against the file that sets them.
-const DATASET_PATH_KEYS: &[&str] = &["path", "root", "annotations", "labels", "catalog"];
+const DATASET_PATH_KEYS: &[&str] = &[
+    "path",
+    "root",
+    "annotations",
+    "labels",
+    "catalog",
+    "metadata",
+];
 
 /// Locates a serde error inside `node`.
 fn locate(node: &Node, err: &serde_path_to_error::Error<serde_json::Error>) -> Origin {

@@ -4,6 +4,7 @@
 mod bad_inputs;
 mod concurrency;
 mod corpus;
+mod datasets;
 mod determinism;
 mod disk;
 mod export;
