@@ -171,6 +171,11 @@ pub enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Evaluations of the method: `eval run WF` scores a finished run.
+    Eval {
+        #[command(subcommand)]
+        command: EvalCommand,
+    },
     /// Remove what no entry needs; with --max-size, least recently used entries
     /// too (never what the latest run of a workflow needs).
     Gc {
@@ -219,6 +224,27 @@ pub enum MaterialsCommand {
         size: usize,
         #[arg(long, default_value_t = 0)]
         seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Score the latest run of a workflow with synthetic references against
+    /// their hidden ground truth, per item and part: agent category (top-1,
+    /// top-3), matched material, fit PSNR, relit PSNR in held-out views under
+    /// held-out light; prints a table and writes a CSV.
+    Run {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Where to write the CSV (default `<out>/eval.csv`).
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+        /// Side of the relit images in pixels.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().resolution)]
+        resolution: u32,
+        /// Rays per pixel of the relit images.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().samples)]
+        samples: u32,
     },
 }
 
@@ -365,6 +391,15 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Materials { command } => cmd_materials(&cli.materials, command),
         Command::Bench { command } => cmd_bench(&cli.materials, command),
+        Command::Eval {
+            command:
+                EvalCommand::Run {
+                    workflow,
+                    csv,
+                    resolution,
+                    samples,
+                },
+        } => cmd_eval_run(&workflow, csv.as_deref(), resolution, samples),
     };
     Ok(code)
 }
@@ -950,6 +985,53 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                     1
                 }
             }
+        }
+    }
+}
+
+fn cmd_eval_run(
+    args: &WorkflowArgs,
+    csv: Option<&std::path::Path>,
+    resolution: u32,
+    samples: u32,
+) -> i32 {
+    use crate::eval::table;
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    if !(1..=4096).contains(&resolution) || !(1..=1024).contains(&samples) {
+        eprintln!("error: `--resolution` must be in [1, 4096] and `--samples` in [1, 1024]");
+        return EXIT_INVALID;
+    }
+    let options = table::RelitOptions {
+        resolution,
+        samples,
+        ..Default::default()
+    };
+    let result = match table::evaluate(&workflow, &options) {
+        Ok(result) => result,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return match err {
+                table::EvalError::Session(_) => EXIT_INVALID,
+                _ => 1,
+            };
+        }
+    };
+    let _ = table::print_table(&result, &mut std::io::stdout().lock());
+    let path = csv.map_or_else(
+        || workflow.out_dir.join("eval.csv"),
+        std::path::Path::to_path_buf,
+    );
+    match table::write_csv(&result, &path) {
+        Ok(()) => {
+            println!("{}", path.display());
+            0
+        }
+        Err(err) => {
+            eprintln!("error: {err}");
+            1
         }
     }
 }

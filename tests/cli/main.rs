@@ -7,6 +7,7 @@ mod corpus;
 mod datasets;
 mod determinism;
 mod disk;
+mod eval;
 mod export;
 mod fake_a1111;
 mod fuzz;
