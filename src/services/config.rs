@@ -239,6 +239,13 @@ pub struct MockAgentConfig {
     /// `oracle` or `heuristic` (default `heuristic`, which needs no ground truth).
     #[serde(default = "defaults::mock_mode")]
     pub mode: MockMode,
+    /// How many categories the answer names, most likely first (0: all of
+    /// them). A real agent names the few plausible ones (the paper's prompt
+    /// asks for "all plausible" categories, typically one to three), so the
+    /// default is 3; an answer listing every category would let eq. 1 pick a
+    /// far-ranked category whose exemplars happen to fit.
+    #[serde(default = "defaults::mock_answer_len")]
+    pub answer_len: usize,
 }
 
 /// One ControlNet unit as configured; absent fields take the unit's defaults.
@@ -910,7 +917,9 @@ impl BackendConfig {
                 "image_detail": c.image_detail,
                 "extra_body": c.extra_body,
             }),
-            Self::Mock(c) => json!({ "protocol": protocol, "mode": c.mode }),
+            Self::Mock(c) => {
+                json!({ "protocol": protocol, "mode": c.mode, "answer_len": c.answer_len })
+            }
             Self::A1111(c) => json!({
                 "protocol": protocol,
                 "checkpoint": c.checkpoint,
@@ -1099,6 +1108,9 @@ mod defaults {
     pub fn mock_mode() -> MockMode {
         MockMode::Heuristic
     }
+    pub fn mock_answer_len() -> usize {
+        3
+    }
     pub fn a1111_url() -> String {
         "http://127.0.0.1:7860".into()
     }
@@ -1248,6 +1260,7 @@ mod tests {
             RawTransport::default(),
             &BackendConfig::Mock(MockAgentConfig {
                 mode: MockMode::Oracle,
+                answer_len: 3,
             }),
         ))
         .unwrap();

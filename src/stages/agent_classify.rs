@@ -82,7 +82,8 @@ struct PartAnswer {
 /// How the stage talks to its service.
 enum Backend {
     Chat(Box<crate::services::OpenAiChat>),
-    Mock(MockMode),
+    /// The mode and how many categories the answer names (0: all).
+    Mock(MockMode, usize),
 }
 
 fn backend(handle: Option<&ServiceHandle>) -> Result<(Backend, String), StageError> {
@@ -95,7 +96,7 @@ fn backend(handle: Option<&ServiceHandle>) -> Result<(Backend, String), StageErr
     };
     let protocol = config.protocol().to_string();
     match &config.backend {
-        BackendConfig::Mock(m) => Ok((Backend::Mock(m.mode), protocol)),
+        BackendConfig::Mock(m) => Ok((Backend::Mock(m.mode, m.answer_len), protocol)),
         BackendConfig::OpenaiChat(_) => Ok((
             Backend::Chat(Box::new(
                 crate::services::connect_chat(&config).map_err(service_error)?,
@@ -253,7 +254,8 @@ impl StageKind for AgentClassify {
             .transpose()?;
         let truth = truth_categories(ctx.input_opt("truth"))?;
         let (backend, protocol) = backend(ctx.service)?;
-        if matches!(backend, Backend::Mock(MockMode::Oracle)) && ctx.input_opt("truth").is_none() {
+        if matches!(backend, Backend::Mock(MockMode::Oracle, _)) && ctx.input_opt("truth").is_none()
+        {
             return Err(StageError::input(
                 "the mock agent's `oracle` mode needs the synthetic ground truth: wire input `truth`",
             ));
@@ -380,8 +382,8 @@ impl Job<'_> {
                 },
                 fallback,
             ),
-            Backend::Mock(mode) => {
-                let ranked = match mode {
+            Backend::Mock(mode, answer_len) => {
+                let mut ranked = match mode {
                     MockMode::Heuristic => heuristic(),
                     MockMode::Oracle => {
                         let t = truth
@@ -394,6 +396,9 @@ impl Job<'_> {
                         }
                     }
                 };
+                if *answer_len > 0 {
+                    ranked.truncate(*answer_len);
+                }
                 let reply = json!({"part": part.name, "categories": ranked}).to_string();
                 agent::classify(
                     prompt,
@@ -577,8 +582,16 @@ mod tests {
         assert_eq!(parts[0]["categories"][0], "fabric");
         assert_eq!(parts[1]["categories"][0], "tiles");
         assert_eq!(parts[0]["source"], "agent");
-        assert_eq!(parts[0]["categories"].as_array().unwrap().len(), 4);
+        // A few plausible categories by default, as a real agent answers.
+        assert_eq!(parts[0]["categories"].as_array().unwrap().len(), 3);
         assert_eq!(parts[3]["source"], "unseen");
+        let all = run(
+            &f,
+            json!({"protocol": "mock", "mode": "oracle", "answer_len": 0}),
+            false,
+        );
+        assert_eq!(all["parts"][0]["categories"].as_array().unwrap().len(), 4);
+        assert_eq!(all["parts"][0]["categories"][0], "fabric");
         let text = std::fs::read_to_string(f.staging.join("prompts/prompt.txt")).unwrap();
         assert!(text.contains("armchair") && text.contains("fabric, tiles, metal, wood"));
         let img = image::open(f.staging.join("prompts/part_000.png")).unwrap();

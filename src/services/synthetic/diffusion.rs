@@ -42,8 +42,14 @@ const PARAM_JITTER: f64 = 0.04;
 /// Shadow-ray samples per light, as a square grid.
 const LIGHT_GRID: u32 = 2;
 
-/// The linear value the bright end (90th percentile of the largest channel)
-/// of the object is exposed to, so saturated colours do not clip.
+/// Albedo of the white diffuse reference surface the exposure is metered on.
+const METER_ALBEDO: f32 = 0.8;
+
+/// The linear value the bright end (90th percentile) of the object would have
+/// if it were painted [`METER_ALBEDO`] white. Metering on that, rather than on
+/// the rendered colours, keeps the exposure independent of the materials, as a
+/// photographer's incident-light meter does: a black marble top stays black
+/// instead of being brightened to grey.
 const EXPOSURE_TARGET: f32 = 0.75;
 
 /// A part's hidden material, evaluated.
@@ -133,14 +139,15 @@ fn jitter_params(graph: &crate::material::graph::Graph, rng: &mut Rng) -> Vec<f3
         .collect()
 }
 
-/// Linear radiance of every pixel (`None` for the background).
+/// Linear radiance of every pixel (`None` for the background), with the
+/// radiance a [`METER_ALBEDO`] white diffuse surface would have there.
 fn shade(
     mesh: &Mesh,
     bvh: &Bvh,
     materials: &[HiddenMaterial],
     camera: &Camera,
     lighting: &RoomLighting,
-) -> Vec<Option<[f32; 3]>> {
+) -> Vec<Option<([f32; 3], f32)>> {
     let gbuffer = trace_gbuffer(mesh, bvh, camera);
     let eye = camera.eye;
     render_pixels(camera.width, camera.height, |x, y| {
@@ -156,6 +163,8 @@ fn shade(
             let a = surface.albedo[k];
             lighting.ambient[k] * ((1.0 - m) * a + 0.04 * (1.0 - m) + a * m)
         });
+        let luma = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
+        let mut white = METER_ALBEDO * luma(lighting.ambient);
         for light in &lighting.lights {
             let ln = Vec3::from_array(light.normal);
             let (t1, t2) = orthonormal_basis(ln);
@@ -182,10 +191,11 @@ fn shade(
                     for k in 0..3 {
                         radiance[k] += light.radiance[k] * f[k] * geometry;
                     }
+                    white += luma(light.radiance) * METER_ALBEDO / std::f32::consts::PI * geometry;
                 }
             }
         }
-        Some(radiance)
+        Some((radiance, white))
     })
 }
 
@@ -249,11 +259,7 @@ pub fn render_clean(
     lighting: &RoomLighting,
 ) -> RgbImage {
     let radiance = shade(mesh, bvh, materials, camera, lighting);
-    let mut peaks: Vec<f32> = radiance
-        .iter()
-        .flatten()
-        .map(|c| c[0].max(c[1]).max(c[2]))
-        .collect();
+    let mut peaks: Vec<f32> = radiance.iter().flatten().map(|&(_, white)| white).collect();
     let exposure = if peaks.is_empty() {
         1.0
     } else {
@@ -263,7 +269,7 @@ pub fn render_clean(
     };
     RgbImage::from_fn(camera.width, camera.height, |x, y| {
         match radiance[(y * camera.width + x) as usize] {
-            Some(c) => Rgb(c.map(|v| crate::geometry::render::linear_to_srgb(v * exposure))),
+            Some((c, _)) => Rgb(c.map(|v| crate::geometry::render::linear_to_srgb(v * exposure))),
             None => BACKGROUND,
         }
     })
