@@ -73,7 +73,10 @@ pub struct Provenance {
     pub inputs: BTreeMap<String, Vec<InputDigest>>,
     /// The fit: parts, lights, final losses, and the optimiser's own provenance.
     pub fit: serde_json::Value,
-    /// What was exported: resolution, files, timings.
+    /// What was exported: resolution, formats, files. (No wall-clock
+    /// timings: they differ on every run, and the published files must be
+    /// byte-identical given the seed; the stage records them as notes of its
+    /// cache entry instead.)
     pub export: serde_json::Value,
 }
 
@@ -142,10 +145,6 @@ impl Provenance {
                 "size": report.size,
                 "formats": report.formats,
                 "files": report.files,
-                "timings_s": {
-                    "evaluate_graphs": report.evaluate_s,
-                    "total": report.total_s,
-                },
             }),
         }
     }

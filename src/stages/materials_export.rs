@@ -146,6 +146,7 @@ impl StageKind for MaterialsExport {
         ctx.note("size", report.size);
         ctx.note("formats", report.formats.clone());
         ctx.note("seconds", report.total_s);
+        ctx.note("evaluate_seconds", report.evaluate_s);
         Ok(())
     }
 }

@@ -115,3 +115,104 @@ fn two_runs_from_empty_caches_write_identical_outputs() {
     assert_eq!(outputs.len(), other.len());
     assert_eq!(tree(&a.path("out")), tree(&b.path("out")));
 }
+
+/// A box of two parts (`top` and `sides`, by `usemtl`), as an OBJ file.
+const TWO_PART_BOX: &str = "\
+v -1 -1 -1\nv 1 -1 -1\nv 1 1 -1\nv -1 1 -1\nv -1 -1 1\nv 1 -1 1\nv 1 1 1\nv -1 1 1\n\
+usemtl top\nf 4 8 7\nf 4 7 3\n\
+usemtl sides\nf 1 2 3\nf 1 3 4\nf 5 7 8\nf 5 6 7\nf 1 5 8\nf 1 8 4\nf 2 3 7\nf 2 7 6\nf 1 2 6\nf 1 6 5\n";
+
+/// `materials.export` and `preview.relight` on a fixed fitted model (what
+/// `materials.optimize` would leave), from two empty caches with one and
+/// with two worker threads: the published models, maps, previews and their
+/// index files are byte-identical. (Wall-clock timings used to be written
+/// into `provenance.json` and the preview's `index.json`, so no two runs
+/// agreed; they are now notes of the cache entry.)
+#[test]
+fn export_and_relight_write_identical_outputs_on_every_run() {
+    let run = |jobs: &str| {
+        let project = Project::new();
+        project.file("data/box.obj", TWO_PART_BOX);
+        project.file(
+            "data/items.jsonl",
+            "{\"id\": \"box\", \"mesh\": \"box.obj\", \"prompt\": \"a box\"}\n",
+        );
+        let library = texpro_flow::material::library::Library::embedded().unwrap();
+        for (part, material) in [("top", "walnut"), ("sides", "brushed_steel")] {
+            project.file(
+                &format!("fitted/graphs/{part}.toml"),
+                &library.get(material).unwrap().graph.to_toml(),
+            );
+        }
+        project.file(
+            "fitted/fitted.json",
+            r#"{"parts": [
+                {"name": "top", "material": "walnut", "category": "wood", "graph": "graphs/top.toml", "uv_scale": 2.0},
+                {"name": "sides", "material": "brushed_steel", "category": "metal", "graph": "graphs/sides.toml", "uv_scale": 1.0}],
+              "lights": [{"name": "top", "rgb": [1.0, 1.0, 1.0]}]}"#,
+        );
+        project.file(
+            "wf.toml",
+            &format!(
+                r#"
+[workflow]
+name = "det"
+cache = "cache"
+out = "out"
+
+[dataset]
+kind = "manifest"
+path = "data/items.jsonl"
+
+[stage.load]
+kind = "mesh.load"
+
+[stage.optimize]
+kind = "command"
+params = {{ argv = ["cp", "-r", "{fitted}/.", "{{output.fitted}}"], outputs = ["fitted"], output_types = {{ fitted = "dir" }} }}
+
+[stage.export]
+kind = "materials.export"
+inputs = {{ mesh = "load.mesh", fitted = "optimize.fitted" }}
+params = {{ size = 16 }}
+
+[stage.relight]
+kind = "preview.relight"
+inputs = {{ mesh = "load.mesh", fitted = "optimize.fitted" }}
+params = {{ size = 16, resolution = 16, samples = 2, environments = ["indoor"] }}
+"#,
+                fitted = project.path("fitted").display()
+            ),
+        );
+        let run = project
+            .run(&["run", "wf.toml", "--json", "-j", jobs])
+            .success();
+        assert_eq!(run.counts(), (4, 0, 0, 0), "{}", run.stderr());
+        project
+    };
+    let a = run("1");
+    let b = run("2");
+    let outputs = cached_outputs(&a.path("cache"), "det");
+    assert!(
+        outputs.contains_key(&("box".to_string(), "export".to_string()))
+            && outputs.contains_key(&("box".to_string(), "relight".to_string())),
+        "{:?}",
+        outputs.keys()
+    );
+    let other = cached_outputs(&b.path("cache"), "det");
+    for (key, files) in &outputs {
+        let theirs = other.get(key).expect("the same stages ran");
+        for (name, bytes) in files {
+            assert!(
+                theirs.get(name) == Some(bytes),
+                "{key:?}: `{name}` differs between two runs:\n{}\n---\n{}",
+                String::from_utf8_lossy(bytes),
+                theirs
+                    .get(name)
+                    .map_or(String::new(), |b| String::from_utf8_lossy(b).into_owned())
+            );
+        }
+        assert_eq!(files.len(), theirs.len(), "{key:?}");
+    }
+    assert_eq!(tree(&a.path("out")), tree(&b.path("out")));
+}

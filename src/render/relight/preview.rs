@@ -1,6 +1,8 @@
 //! The relighting preview as files: every setup from every view as a PNG,
 //! a labelled contact sheet (one row per setup, one column per view) and an
-//! `index.json` describing the lights and cameras of each image.
+//! `index.json` describing the lights and cameras of each image (no wall
+//! times: the files must be byte-identical from run to run; the stage notes
+//! the render time in its cache entry).
 
 use std::path::Path;
 use std::time::Instant;
@@ -97,7 +99,6 @@ pub fn write_preview(
                 "point_lights": setup.lighting.points.iter().map(|p| json!({
                     "position": p.position.to_array(), "intensity": p.intensity.to_array(),
                 })).collect::<Vec<_>>(),
-                "seconds": seconds,
             }));
             written.push(PreviewImage {
                 setup: setup.name.clone(),
