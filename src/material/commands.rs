@@ -151,55 +151,124 @@ pub fn fit(
     Ok(report)
 }
 
+/// Side at which [`bench`] times every material to find the most expensive.
+const BENCH_PICK_SIZE: usize = 256;
+
 /// `bench materials`: forward and forward+backward time of the library's
-/// largest graph (most nodes) at 512^2 and 2048^2.
+/// most expensive graph (the slowest forward at [`BENCH_PICK_SIZE`], which
+/// is not always the one with the most nodes) at 512^2 and 2048^2: the
+/// median of several runs, with the machine's load average (the bench
+/// machine is shared, so the load says how far to trust the figures), and
+/// where the time goes per node.
 pub fn bench(lib: &Library, out: &mut dyn Write) -> Result<(), CommandError> {
-    let largest = lib
+    let time = |f: &mut dyn FnMut()| {
+        let t = Instant::now();
+        f();
+        t.elapsed().as_secs_f64()
+    };
+    let mut costs: Vec<(f64, &Graph)> = lib
         .materials()
         .iter()
-        .max_by_key(|e| e.graph.node_count())
-        .ok_or(CommandError::EmptyLibrary)?;
-    let g = &largest.graph;
+        .map(|e| {
+            let best = (0..3)
+                .map(|_| {
+                    time(&mut || {
+                        e.graph.evaluate(BENCH_PICK_SIZE);
+                    })
+                })
+                .fold(f64::INFINITY, f64::min);
+            (best, &e.graph)
+        })
+        .collect();
+    costs.sort_by(|a, b| b.0.total_cmp(&a.0));
+    let &(_, g) = costs.first().ok_or(CommandError::EmptyLibrary)?;
+    let runners_up: Vec<String> = costs
+        .iter()
+        .take(4)
+        .map(|(t, g)| format!("{} {:.1} ms", g.meta.name, t * 1e3))
+        .collect();
     writeln!(
         out,
-        "largest graph: `{}` ({} nodes, {} params), {} threads",
+        "slowest forward at {BENCH_PICK_SIZE}^2: {}",
+        runners_up.join(", ")
+    )?;
+    writeln!(
+        out,
+        "benchmarking `{}` ({} nodes, {} params), {} threads, load average {}",
         g.meta.name,
         g.node_count(),
         g.param_info().len(),
-        rayon::current_num_threads()
+        rayon::current_num_threads(),
+        load_average()
     )?;
-    for size in [512usize, 2048] {
-        let reps = if size <= 512 { 5 } else { 2 };
-        let mut fwd = f64::INFINITY;
-        let mut both = f64::INFINITY;
+    for (size, reps) in [(512usize, 9usize), (2048, 5)] {
+        let mut fwd = Vec::with_capacity(reps);
+        let mut both = Vec::with_capacity(reps);
         for _ in 0..reps {
-            let t = Instant::now();
-            let maps = g.evaluate(size);
-            fwd = fwd.min(t.elapsed().as_secs_f64());
-            drop(maps);
-            let t = Instant::now();
-            let (maps, tape) = g.evaluate_with_tape(size);
-            let mut grads = super::graph::MapGrads::zeros(size);
-            grads.basecolor.data.iter_mut().for_each(|v| *v = 1.0);
-            grads.roughness.data.iter_mut().for_each(|v| *v = 1.0);
-            grads
-                .normal
-                .data
-                .iter_mut()
-                .step_by(3)
-                .for_each(|v| *v = 1.0);
-            let d = g.backward(&tape, &grads);
-            both = both.min(t.elapsed().as_secs_f64());
-            drop((maps, d));
+            fwd.push(time(&mut || {
+                g.evaluate(size);
+            }));
+            both.push(time(&mut || {
+                let (_, tape) = g.evaluate_with_tape(size);
+                g.backward(&tape, &unit_grads(size));
+            }));
         }
         writeln!(
             out,
-            "{size:>5}^2  forward {:8.1} ms  forward+backward {:8.1} ms",
-            fwd * 1e3,
-            both * 1e3
+            "{size:>5}^2  forward {:8.1} ms  forward+backward {:8.1} ms  (median of {reps}; forward min {:.1}, max {:.1})",
+            median(&mut fwd) * 1e3,
+            median(&mut both) * 1e3,
+            fwd[0] * 1e3,
+            fwd[reps - 1] * 1e3,
         )?;
     }
+    writeln!(out, "per node at 2048^2 (forward, adjoint):")?;
+    for t in g.profile(&unit_grads(2048)).iter().take(8) {
+        writeln!(
+            out,
+            "  {:<20} {:<17} {:7.1} ms {:7.1} ms",
+            t.id,
+            t.op,
+            t.forward_s * 1e3,
+            t.adjoint_s * 1e3
+        )?;
+    }
+    writeln!(out, "load average after: {}", load_average())?;
     Ok(())
+}
+
+/// Gradients of 1 on base colour, roughness and the normal's x: every
+/// adjoint that feeds them runs.
+fn unit_grads(size: usize) -> super::graph::MapGrads {
+    let mut grads = super::graph::MapGrads::zeros(size);
+    grads.basecolor.data.fill(1.0);
+    grads.roughness.data.fill(1.0);
+    grads
+        .normal
+        .data
+        .iter_mut()
+        .step_by(3)
+        .for_each(|v| *v = 1.0);
+    grads
+}
+
+/// Sorts `v` and returns its median.
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    let m = v.len() / 2;
+    if v.len() % 2 == 1 {
+        v[m]
+    } else {
+        0.5 * (v[m - 1] + v[m])
+    }
+}
+
+/// The 1, 5 and 15 minute load averages (Linux), or `unknown`.
+fn load_average() -> String {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))
+        .unwrap_or_else(|| "unknown".into())
 }
 
 #[cfg(test)]

@@ -259,6 +259,17 @@ impl MapGrads {
     }
 }
 
+/// Where the time of one node goes (see [`Graph::profile`]).
+#[derive(Debug, Clone)]
+pub struct NodeTime {
+    pub id: String,
+    pub op: &'static str,
+    /// Seconds in the node's forward kernel.
+    pub forward_s: f64,
+    /// Seconds in its adjoint (0 when no gradient reached it).
+    pub adjoint_s: f64,
+}
+
 /// The forward pass's images, kept for [`Graph::backward`].
 #[derive(Debug)]
 pub struct Tape {
@@ -550,16 +561,48 @@ impl Graph {
     /// Evaluates the maps and keeps every intermediate image for
     /// [`Graph::backward`].
     pub fn evaluate_with_tape(&self, size: usize) -> (Maps, Tape) {
+        self.evaluate_with_tape_timed(size, None)
+    }
+
+    /// [`Graph::evaluate_with_tape`], adding each node's forward time (in
+    /// seconds) into `times` (indexed like the nodes) when given.
+    fn evaluate_with_tape_timed(&self, size: usize, mut times: Option<&mut [f64]>) -> (Maps, Tape) {
         let size = size.max(1);
         let live = self.live();
         let mut images: Vec<Option<Image>> = vec![None; self.nodes.len()];
         for &i in &self.order {
             if live[i] {
+                let t = std::time::Instant::now();
                 images[i] = Some(self.eval_node(i, &images, size));
+                if let Some(times) = times.as_deref_mut() {
+                    times[i] += t.elapsed().as_secs_f64();
+                }
             }
         }
         let maps = self.maps_from(&images, size);
         (maps, Tape { size, images })
+    }
+
+    /// Forward and adjoint time of every live node at the size of `grads`
+    /// (the map gradients the adjoints start from), slowest forward first:
+    /// where a bench's time goes.
+    pub fn profile(&self, grads: &MapGrads) -> Vec<NodeTime> {
+        let n = self.nodes.len();
+        let (mut fwd, mut adj) = (vec![0.0; n], vec![0.0; n]);
+        let (_, tape) = self.evaluate_with_tape_timed(grads.basecolor.n, Some(&mut fwd));
+        self.backward_timed(&tape, grads, Some(&mut adj));
+        let live = self.live();
+        let mut out: Vec<NodeTime> = (0..n)
+            .filter(|&i| live[i])
+            .map(|i| NodeTime {
+                id: self.nodes[i].id.clone(),
+                op: self.nodes[i].spec.name,
+                forward_s: fwd[i],
+                adjoint_s: adj[i],
+            })
+            .collect();
+        out.sort_by(|a, b| b.forward_s.total_cmp(&a.forward_s));
+        out
     }
 
     fn source_image(&self, k: usize, images: &[Option<Image>], size: usize) -> Option<Image> {
@@ -596,6 +639,16 @@ impl Graph {
     /// The gradient of a loss w.r.t. the normalised parameters, from its
     /// gradients w.r.t. the maps of the forward recorded in `tape`.
     pub fn backward(&self, tape: &Tape, grads: &MapGrads) -> Vec<f32> {
+        self.backward_timed(tape, grads, None)
+    }
+
+    /// [`Graph::backward`], adding each node's adjoint time into `times`.
+    fn backward_timed(
+        &self,
+        tape: &Tape,
+        grads: &MapGrads,
+        mut times: Option<&mut [f64]>,
+    ) -> Vec<f32> {
         let n = self.nodes.len();
         let mut adj: Vec<Option<Image>> = vec![None; n];
         let add = |adj: &mut Vec<Option<Image>>, i: usize, g: Image| match &mut adj[i] {
@@ -624,6 +677,7 @@ impl Graph {
         let mut flat: Vec<Vec<f64>> = vec![Vec::new(); n];
         for &i in self.order.iter().rev() {
             let Some(d) = adj[i].take() else { continue };
+            let started = std::time::Instant::now();
             let node = &self.nodes[i];
             let ins: Vec<Option<&Image>> = node
                 .inputs
@@ -643,7 +697,9 @@ impl Graph {
                 }
             }
             flat[i] = g.d;
-            // Re-derive offsets for this node's params to read `flat` below.
+            if let Some(times) = times.as_deref_mut() {
+                times[i] += started.elapsed().as_secs_f64();
+            }
         }
         self.params
             .iter()

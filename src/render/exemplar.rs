@@ -15,8 +15,19 @@
 //! G  = G1(n.l) G1(n.v),  G1(x) = x / (x (1 - k) + k),  k = alpha / 2
 //! f  = (1 - m) a / pi + D F G / (4 (n.l) (n.v))
 //! L  = f I (n.l) / |light - p|^2
-//! px = clamp(L, 0, 1)^(1/2.2)
+//! T  = L                                  for L <= K
+//!      K + (1 - K) s / (1 + s),  s = (L - K) / (1 - K)    above
+//! px = T^(1/2.2)
 //! ```
+//!
+//! Two deliberate departures from DiffMat, both because its render washes
+//! whites out: the default intensity `I` is [`DEFAULT_INTENSITY`] rather than
+//! DiffMat's 3300 (at 3300 an albedo above about 0.6 clips at the plane's
+//! centre, so white paper, plaster and glaze all render as the same blank
+//! disc), and radiance above the knee `K` ([`SHOULDER_KNEE`]) rolls off
+//! smoothly towards 1 instead of clipping, so highlights keep their shape and
+//! every pixel keeps a gradient for the fits. Below the knee the render is
+//! DiffMat's exactly.
 //!
 //! The adjoint differentiates this per pixel in forward mode (a dual number
 //! carrying the 8 partials w.r.t. base colour, normal, roughness and
@@ -39,17 +50,46 @@ pub struct ExemplarLight {
     pub intensity: [f32; 3],
 }
 
-/// DiffMat's renderer defaults: a 30-unit plane seen from 25 units up, lit by
-/// a light of intensity 3300 at the camera.
+/// Light intensity of the default exemplar: a white albedo (0.8 linear) at
+/// the plane's centre renders at 0.8 instead of clipping, as it does at
+/// DiffMat's 3300 (see the module docs).
+pub const DEFAULT_INTENSITY: f32 = 2000.0;
+
+/// Linear radiance above which the render rolls off towards 1 rather than
+/// clipping.
+pub const SHOULDER_KNEE: f32 = 0.75;
+
+/// DiffMat's renderer geometry (a 30-unit plane seen from 25 units up, the
+/// light at the camera), with the light at [`DEFAULT_INTENSITY`].
 impl Default for ExemplarLight {
     fn default() -> Self {
         Self {
             plane_size: 30.0,
             camera_height: 25.0,
             light_position: [0.0, 0.0, 25.0],
-            intensity: [3300.0; 3],
+            intensity: [DEFAULT_INTENSITY; 3],
         }
     }
+}
+
+/// The display value of linear radiance `x` and its derivative: the
+/// shoulder `T` of the module docs, then the display gamma.
+#[inline]
+fn display(x: f32) -> (f32, f32) {
+    if x <= 0.0 {
+        return (0.0, 0.0);
+    }
+    let (t, dt) = if x <= SHOULDER_KNEE {
+        (x, 1.0)
+    } else {
+        let s = (x - SHOULDER_KNEE) / (1.0 - SHOULDER_KNEE);
+        (
+            SHOULDER_KNEE + (1.0 - SHOULDER_KNEE) * s / (1.0 + s),
+            1.0 / ((1.0 + s) * (1.0 + s)),
+        )
+    };
+    let y = t.powf(1.0 / GAMMA);
+    (y, y / (GAMMA * t) * dt)
 }
 
 /// Display gamma of the exemplar (and of sRGB-ish base colours).
@@ -229,7 +269,7 @@ pub fn render_exemplar(maps: &Maps, light: &ExemplarLight) -> Image {
             let (bc, nrm, r, m) = pixel_inputs(maps, j * n + i);
             let rad = shade(light, plane_point(light, i, j, n), bc, nrm, r, m);
             for c in 0..3 {
-                row[i * 3 + c] = rad[c].clamp(0.0, 1.0).powf(1.0 / GAMMA);
+                row[i * 3 + c] = display(rad[c]).0;
             }
         }
     })
@@ -261,12 +301,10 @@ pub fn render_exemplar_adjoint(maps: &Maps, light: &ExemplarLight, d_image: &Ima
                     );
                     #[allow(clippy::needless_range_loop)] // several arrays share the index
                     for c in 0..3 {
-                        let x = rad[c].v;
-                        if x <= 0.0 || x >= 1.0 {
+                        let dpx = display(rad[c].v).1 * d_image.data[3 * t + c];
+                        if dpx == 0.0 {
                             continue;
                         }
-                        let dpx =
-                            (1.0 / GAMMA) * x.powf(1.0 / GAMMA - 1.0) * d_image.data[3 * t + c];
                         for k in 0..8 {
                             out[8 * i + k] += dpx * rad[c].d[k];
                         }
@@ -341,9 +379,35 @@ mod tests {
         // alpha = 1: D = 1/pi, k = 1/2, G = 1.
         let a = 0.5f32.powf(2.2);
         let f = a / std::f32::consts::PI + (1.0 / std::f32::consts::PI) * 0.04 / 4.0;
-        let expect = (f * 3300.0 / (25.0 * 25.0)).min(1.0).powf(1.0 / 2.2);
+        let expect = (f * DEFAULT_INTENSITY / (25.0 * 25.0)).powf(1.0 / 2.2);
+        assert!(f * DEFAULT_INTENSITY / (25.0 * 25.0) < SHOULDER_KNEE);
         let got = img.at(4, 4, 0);
         assert!((got - expect).abs() < 1e-4, "{got} vs {expect}");
+    }
+
+    #[test]
+    fn whites_stay_distinct_and_highlights_roll_off_smoothly() {
+        // Above the knee the render still rises with radiance (no clip) and
+        // never reaches 1; the shoulder joins the straight part without a kink.
+        let (a, da) = display(SHOULDER_KNEE);
+        let (b, db) = display(SHOULDER_KNEE + 1e-4);
+        assert!(b > a);
+        assert!((a - SHOULDER_KNEE.powf(1.0 / GAMMA)).abs() < 1e-6);
+        assert!((da - db).abs() < 1e-3 * da, "{da} vs {db}");
+        let (w1, w2, w3) = (display(0.9).0, display(1.5).0, display(50.0).0);
+        assert!(w1 < w2 && w2 < w3 && w3 < 1.0, "{w1} {w2} {w3}");
+        // A white and a light-grey plane render apart at the centre.
+        let n = 9;
+        let mut maps = random_maps(n, &mut Rng::new(2));
+        maps.normal = Image::filled(n, &[0.0, 0.0, 1.0]);
+        maps.roughness = Image::filled(n, &[0.8]);
+        maps.metallic = Image::filled(n, &[0.0]);
+        let centre = |bc: f32, maps: &mut Maps| {
+            maps.basecolor = Image::filled(n, &[bc; 3]);
+            render_exemplar(maps, &ExemplarLight::default()).at(4, 4, 0)
+        };
+        let (white, grey) = (centre(0.95, &mut maps), centre(0.85, &mut maps));
+        assert!(white - grey > 0.03, "white {white} vs light grey {grey}");
     }
 
     #[test]
@@ -351,9 +415,9 @@ mod tests {
         let n = 6;
         let mut rng = Rng::new(9);
         let maps = random_maps(n, &mut rng);
-        // A dimmer light keeps most pixels off the clamp at 1.
+        // Uneven channels put pixels both below and on the shoulder.
         let light = ExemplarLight {
-            intensity: [900.0, 700.0, 500.0],
+            intensity: [4000.0, 1500.0, 600.0],
             ..Default::default()
         };
         let w = Image {

@@ -124,6 +124,19 @@ fn fade(t: f32) -> f32 {
 
 impl Lattice {
     fn new(sx: usize, sy: usize, gradient: bool, seed: u64, n: usize) -> Self {
+        let px_per_cell = n as f32 / sx.max(sy) as f32;
+        let weight = ((px_per_cell - 1.0) / 2.0).clamp(0.0, 1.0);
+        if weight == 0.0 {
+            // Fully faded: the octave is its mean, 0.5, and needs no table.
+            return Self {
+                sx,
+                sy,
+                gradient,
+                table: Vec::new(),
+                cols: Vec::new(),
+                weight,
+            };
+        }
         let mut rng = Rng::new(seed);
         let table = if gradient {
             (0..sx * sy)
@@ -144,19 +157,27 @@ impl Lattice {
                 (i0 as u32, ((i0 + 1) % sx) as u32, fade(t), t)
             })
             .collect();
-        let px_per_cell = n as f32 / sx.max(sy) as f32;
         Self {
             sx,
             sy,
             gradient,
             table,
             cols,
-            weight: ((px_per_cell - 1.0) / 2.0).clamp(0.0, 1.0),
+            weight,
         }
+    }
+
+    /// Whether the octave is faded out entirely (constant 0.5).
+    fn faded(&self) -> bool {
+        self.weight == 0.0
     }
 
     /// Writes row `j` of this octave's noise, in [0, 1], into `out`.
     fn row(&self, j: usize, n: usize, out: &mut [f32]) {
+        if self.faded() {
+            out.fill(0.5);
+            return;
+        }
         let y = coord(j, n) * self.sy as f32;
         let fy = y.floor();
         let ty = y - fy;
@@ -227,14 +248,22 @@ fn fbm_forward(p: &P<'_>, _: &[Option<&Image>], n: usize) -> Image {
     let pers = p.f("persistence");
     let amps: Vec<f32> = (0..lats.len()).map(|o| pers.powi(o as i32)).collect();
     let total: f32 = amps.iter().sum();
+    // Faded octaves are the constant 0.5: fold them into the starting value.
+    let base: f32 = lats
+        .iter()
+        .zip(&amps)
+        .filter(|(lat, _)| lat.faded())
+        .map(|(_, a)| 0.5 * a)
+        .sum();
     Image::from_rows(n, 1, |j, row| {
         let mut tmp = vec![0.0f32; n];
-        row.fill(0.0);
-        for (lat, a) in lats.iter().zip(&amps) {
+        row.fill(base);
+        for (lat, a) in lats.iter().zip(&amps).filter(|(lat, _)| !lat.faded()) {
             lat.row(j, n, &mut tmp);
             row.iter_mut().zip(&tmp).for_each(|(r, t)| *r += a * t);
         }
-        row.iter_mut().for_each(|r| *r /= total);
+        let inv = 1.0 / total;
+        row.iter_mut().for_each(|r| *r *= inv);
     })
 }
 
@@ -262,11 +291,14 @@ fn fbm_adjoint(
     let b: f64 = amps.iter().sum();
     let db: f64 = damps.iter().sum();
     let n = d.n;
+    let faded = |o: &usize| lats[*o].faded();
+    let a0: f64 = (0..m).filter(faded).map(|o| 0.5 * amps[o]).sum();
+    let da0: f64 = (0..m).filter(faded).map(|o| 0.5 * damps[o]).sum();
     let sums = par_rows_sum(n, 1, |j, acc| {
         let mut tmp = vec![0.0f32; n];
-        let mut a = vec![0.0f64; n];
-        let mut da = vec![0.0f64; n];
-        for (o, lat) in lats.iter().enumerate() {
+        let mut a = vec![a0; n];
+        let mut da = vec![da0; n];
+        for (o, lat) in lats.iter().enumerate().filter(|(o, _)| !faded(o)) {
             lat.row(j, n, &mut tmp);
             for i in 0..n {
                 a[i] += amps[o] * tmp[i] as f64;
@@ -344,8 +376,14 @@ pub static CELLS: OpSpec = OpSpec {
 struct Cells {
     s: usize,
     jitter: f32,
-    /// Per cell: feature point offset in [0, 1)^2 and a random value.
-    table: Vec<[f32; 3]>,
+    /// Per cell: the feature point's offset from the cell centre before
+    /// jitter (in [-1/2, 1/2)^2) and a random value.
+    table: Vec<CellPoint>,
+}
+
+struct CellPoint {
+    offset: [f32; 2],
+    value: f32,
 }
 
 struct Nearest {
@@ -360,52 +398,75 @@ struct Nearest {
 impl Cells {
     fn new(p: &P<'_>) -> Self {
         let s = p.int("scale").max(1) as usize;
+        let jitter = p.f("jitter");
         let mut rng = Rng::new(p.seed("seed", 0));
         let table = (0..s * s)
-            .map(|_| [rng.next_f32(), rng.next_f32(), rng.next_f32()])
+            .map(|_| {
+                let (a, b, value) = (rng.next_f32(), rng.next_f32(), rng.next_f32());
+                CellPoint {
+                    offset: [a - 0.5, b - 0.5],
+                    value,
+                }
+            })
             .collect();
-        Self {
-            s,
-            jitter: p.f("jitter"),
-            table,
-        }
+        Self { s, jitter, table }
     }
 
     /// The two nearest feature points among the 3x3 neighbouring cells (the
     /// usual approximation; exact for f1 since points stay inside their cells).
+    /// Compares squared distances and takes the two square roots at the end.
     fn nearest(&self, u: f32, v: f32) -> Nearest {
-        let s = self.s as i64;
-        let (x, y) = (u * self.s as f32, v * self.s as f32);
-        let (cx, cy) = (x.floor() as i64, y.floor() as i64);
-        let mut best = [(f32::INFINITY, 0.0f32, 0.0f32); 2];
-        for oy in -1..=1 {
-            for ox in -1..=1 {
-                let (gx, gy) = (cx + ox, cy + oy);
-                let t = &self.table[(gy.rem_euclid(s) * s + gx.rem_euclid(s)) as usize];
-                let (ox_, oy_) = (t[0] - 0.5, t[1] - 0.5);
-                let qx = gx as f32 + 0.5 + self.jitter * ox_;
-                let qy = gy as f32 + 0.5 + self.jitter * oy_;
-                let (dx, dy) = (qx - x, qy - y);
-                let dist = (dx * dx + dy * dy).sqrt();
-                let dd = if dist > 1e-12 {
-                    (dx * ox_ + dy * oy_) / dist
-                } else {
-                    0.0
-                };
-                if dist < best[0].0 {
+        let s = self.s;
+        let (x, y) = (u * s as f32, v * s as f32);
+        let (cx, cy) = (x.floor(), y.floor());
+        // Wrapped cell index of `c + o` for o in -1..=1, without a division
+        // (c is within one cell of [0, s) since u, v are).
+        let wrap = |c: f32, o: i64| {
+            let k = c as i64 + o;
+            let n = s as i64;
+            (if k < 0 {
+                k + n
+            } else if k >= n {
+                k - n
+            } else {
+                k
+            }) as usize
+        };
+        let xs = [wrap(cx, -1), wrap(cx, 0), wrap(cx, 1)];
+        let mut best = [(f32::INFINITY, 0usize, 0.0f32, 0.0f32); 2];
+        for oy in 0..3 {
+            let row = wrap(cy, oy as i64 - 1) * s;
+            let gy = cy + (oy as f32 - 1.0);
+            for (ox, &col) in xs.iter().enumerate() {
+                let t = &self.table[row + col];
+                let dx = (cx + (ox as f32 - 1.0) + 0.5 + self.jitter * t.offset[0]) - x;
+                let dy = (gy + 0.5 + self.jitter * t.offset[1]) - y;
+                let d2 = dx * dx + dy * dy;
+                if d2 < best[0].0 {
                     best[1] = best[0];
-                    best[0] = (dist, dd, t[2]);
-                } else if dist < best[1].0 {
-                    best[1] = (dist, dd, t[2]);
+                    best[0] = (d2, row + col, dx, dy);
+                } else if d2 < best[1].0 {
+                    best[1] = (d2, row + col, dx, dy);
                 }
             }
         }
+        let finish = |(d2, k, dx, dy): (f32, usize, f32, f32)| {
+            let dist = d2.sqrt();
+            let o = &self.table[k].offset;
+            let dd = if dist > 1e-12 {
+                (dx * o[0] + dy * o[1]) / dist
+            } else {
+                0.0
+            };
+            (dist, dd)
+        };
+        let ((d1, dd1), (d2, dd2)) = (finish(best[0]), finish(best[1]));
         Nearest {
-            d1: best[0].0,
-            d2: best[1].0,
-            dd1: best[0].1,
-            dd2: best[1].1,
-            value: best[0].2,
+            d1,
+            d2,
+            dd1,
+            dd2,
+            value: self.table[best[0].1].value,
         }
     }
 }

@@ -220,20 +220,40 @@ pub static TILES: OpSpec = OpSpec {
 const DIRECTIONS: &[&str] = &["horizontal", "vertical"];
 
 /// The coordinate a pattern varies along: `horizontal` bands vary along v.
-fn along(p: &P<'_>, u: f32, v: f32) -> f32 {
-    if p.choice("direction") == 0 { v } else { u }
+fn along(horizontal: bool, u: f32, v: f32) -> f32 {
+    if horizontal { v } else { u }
 }
 
-fn stripe(p: &P<'_>, u: f32, v: f32) -> (f32, Partials) {
-    let k = p.int("count").max(1) as f32;
-    let (w, s, ph) = (p.f("width"), p.f("softness") + EDGE_WIDTH, p.f("phase"));
-    let x = along(p, u, v) * k + ph;
-    let t = x - x.floor();
-    let d = (t - 0.5).abs();
-    let z = (0.5 * w - d) / s + 0.5;
-    let (h, dh) = smoothstep(z);
-    let sign = if t > 0.5 { 1.0 } else { -1.0 };
-    (h, [dh * 0.5 / s, dh * -(z - 0.5) / s, dh * -sign / s, 0.0])
+/// The params of `stripes`, read once per image rather than per pixel.
+struct Stripe {
+    horizontal: bool,
+    count: f32,
+    width: f32,
+    soft: f32,
+    phase: f32,
+}
+
+impl Stripe {
+    fn new(p: &P<'_>) -> Self {
+        Self {
+            horizontal: p.choice("direction") == 0,
+            count: p.int("count").max(1) as f32,
+            width: p.f("width"),
+            soft: p.f("softness") + EDGE_WIDTH,
+            phase: p.f("phase"),
+        }
+    }
+
+    fn eval(&self, u: f32, v: f32) -> (f32, Partials) {
+        let (w, s) = (self.width, self.soft);
+        let x = along(self.horizontal, u, v) * self.count + self.phase;
+        let t = x - x.floor();
+        let d = (t - 0.5).abs();
+        let z = (0.5 * w - d) / s + 0.5;
+        let (h, dh) = smoothstep(z);
+        let sign = if t > 0.5 { 1.0 } else { -1.0 };
+        (h, [dh * 0.5 / s, dh * -(z - 0.5) / s, dh * -sign / s, 0.0])
+    }
 }
 
 pub static STRIPES: OpSpec = OpSpec {
@@ -264,28 +284,37 @@ pub static STRIPES: OpSpec = OpSpec {
         float("phase", 0.0, 1.0, 0.0, "shift, in periods"),
     ],
     output: OutKind::Grey,
-    forward: |p, _, n| render(n, |u, v| stripe(p, u, v)),
+    forward: |p, _, n| {
+        let s = Stripe::new(p);
+        render(n, |u, v| s.eval(u, v))
+    },
     adjoint: |p, _, _, d, g| {
-        reduce(d, &["width", "softness", "phase"], g, |u, v| {
-            stripe(p, u, v)
-        });
+        let s = Stripe::new(p);
+        reduce(d, &["width", "softness", "phase"], g, |u, v| s.eval(u, v));
         vec![]
     },
 };
 
 const WEAVES: &[&str] = &["plain", "twill"];
 
-fn weave(p: &P<'_>, u: f32, v: f32) -> (f32, Partials) {
-    let t = p.int("threads").max(1) as f32;
-    let w = p.f("width");
+/// The params of `weave`: thread count, width, twill.
+fn weave_params(p: &P<'_>) -> (f32, f32, bool) {
+    (
+        p.int("threads").max(1) as f32,
+        p.f("width"),
+        p.choice("pattern") == 1,
+    )
+}
+
+fn weave((t, w, twill): (f32, f32, bool), u: f32, v: f32) -> (f32, Partials) {
     let (x, y) = (u * t, v * t);
     let (ci, cj) = (x.floor(), y.floor());
     let (fx, fy) = (x - ci, y - cj);
     let (i, j) = (ci as i64, cj as i64);
-    let over = if p.choice("pattern") == 0 {
-        (i + j).rem_euclid(2) == 0
-    } else {
+    let over = if twill {
         (i + j).rem_euclid(4) < 2
+    } else {
+        (i + j).rem_euclid(2) == 0
     };
     let sgn = if over { 1.0 } else { -1.0 };
     // A thread's cross-section is a parabola of half-width w/2 (profile and
@@ -330,16 +359,28 @@ pub static WEAVE: OpSpec = OpSpec {
         ),
     ],
     output: OutKind::Grey,
-    forward: |p, _, n| render(n, |u, v| weave(p, u, v)),
+    forward: |p, _, n| {
+        let w = weave_params(p);
+        render(n, |u, v| weave(w, u, v))
+    },
     adjoint: |p, _, _, d, g| {
-        reduce(d, &["width"], g, |u, v| weave(p, u, v));
+        let w = weave_params(p);
+        reduce(d, &["width"], g, |u, v| weave(w, u, v));
         vec![]
     },
 };
 
-fn linear(p: &P<'_>, u: f32, v: f32) -> (f32, Partials) {
-    let k = p.int("repeat").max(1) as f32;
-    let x = along(p, u, v) * k + p.f("phase");
+/// The params of `linear_gradient`: direction, repeats, phase.
+fn linear_params(p: &P<'_>) -> (bool, f32, f32) {
+    (
+        p.choice("direction") == 0,
+        p.int("repeat").max(1) as f32,
+        p.f("phase"),
+    )
+}
+
+fn linear((horizontal, k, phase): (bool, f32, f32), u: f32, v: f32) -> (f32, Partials) {
+    let x = along(horizontal, u, v) * k + phase;
     let t = x - x.floor();
     let s = 2.0 * t - 1.0;
     (1.0 - s.abs(), [-2.0 * s.signum(), 0.0, 0.0, 0.0])
@@ -359,16 +400,28 @@ pub static LINEAR_GRADIENT: OpSpec = OpSpec {
         float("phase", 0.0, 1.0, 0.0, "shift, in repeats"),
     ],
     output: OutKind::Grey,
-    forward: |p, _, n| render(n, |u, v| linear(p, u, v)),
+    forward: |p, _, n| {
+        let l = linear_params(p);
+        render(n, |u, v| linear(l, u, v))
+    },
     adjoint: |p, _, _, d, g| {
-        reduce(d, &["phase"], g, |u, v| linear(p, u, v));
+        let l = linear_params(p);
+        reduce(d, &["phase"], g, |u, v| linear(l, u, v));
         vec![]
     },
 };
 
-fn radial(p: &P<'_>, u: f32, v: f32) -> (f32, Partials) {
-    let k = p.int("repeat").max(1) as f32;
-    let (cx, cy, r) = (p.f("centre_x"), p.f("centre_y"), p.f("radius"));
+/// The params of `radial_gradient`: repeats, centre, radius.
+fn radial_params(p: &P<'_>) -> [f32; 4] {
+    [
+        p.int("repeat").max(1) as f32,
+        p.f("centre_x"),
+        p.f("centre_y"),
+        p.f("radius"),
+    ]
+}
+
+fn radial([k, cx, cy, r]: [f32; 4], u: f32, v: f32) -> (f32, Partials) {
     let wrap = |a: f32| a - (a + 0.5).floor();
     let (dx, dy) = (wrap(u * k - cx), wrap(v * k - cy));
     let d = (dx * dx + dy * dy).sqrt();
@@ -390,10 +443,14 @@ pub static RADIAL_GRADIENT: OpSpec = OpSpec {
         float("radius", 0.01, 1.0, 0.5, "radius, in cells"),
     ],
     output: OutKind::Grey,
-    forward: |p, _, n| render(n, |u, v| radial(p, u, v)),
+    forward: |p, _, n| {
+        let r = radial_params(p);
+        render(n, |u, v| radial(r, u, v))
+    },
     adjoint: |p, _, _, d, g| {
+        let r = radial_params(p);
         reduce(d, &["centre_x", "centre_y", "radius"], g, |u, v| {
-            radial(p, u, v)
+            radial(r, u, v)
         });
         vec![]
     },

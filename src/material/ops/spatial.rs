@@ -208,15 +208,21 @@ fn kernel(s: f32) -> (Vec<f32>, Vec<f32>) {
 
 fn blur_x(x: &Image, k: &[f32]) -> Image {
     let (n, c) = (x.n, x.c);
-    let r = (k.len() / 2) as i64;
+    let r = k.len() / 2;
     Image::from_rows(n, c, |j, row| {
+        // The row with `r` wrapped pixels on each side, so the taps need no
+        // wrapping of their own.
         let src = &x.data[j * n * c..(j + 1) * n * c];
-        for i in 0..n {
-            for (t, w) in k.iter().enumerate() {
-                let s = (i as i64 + t as i64 - r).rem_euclid(n as i64) as usize;
-                for ch in 0..c {
-                    row[i * c + ch] += w * src[s * c + ch];
-                }
+        let padded: Vec<f32> = (0..n + 2 * r)
+            .flat_map(|t| {
+                let s = (t + n * (r / n + 1) - r) % n;
+                src[s * c..s * c + c].iter().copied()
+            })
+            .collect();
+        for (i, px) in row.chunks_mut(c).enumerate() {
+            let window = &padded[i * c..(i + k.len()) * c];
+            for (w, tap) in k.iter().zip(window.chunks(c)) {
+                px.iter_mut().zip(tap).for_each(|(o, v)| *o += w * v);
             }
         }
     })
