@@ -476,6 +476,9 @@ fn unusable_agent_replies_fall_back_and_are_recorded() {
             server.url
         ),
     );
+    // One item at a low resolution, and a library of two categories: every
+    // part falls back to eq. 1 over the whole library, which over all 19
+    // categories took 20 s of this test in a debug build.
     let run = project.run(&[
         "run",
         "wf.toml",
@@ -488,6 +491,8 @@ fn unusable_agent_replies_fall_back_and_are_recorded() {
         "stage.views.params.resolution=128",
         "--set",
         "stage.exemplars.params.size=64",
+        "--set",
+        "stage.exemplars.params.categories=[\"wood\", \"metal\"]",
     ]);
     assert_eq!(run.code(), 0, "{}", run.stderr());
     assert!(

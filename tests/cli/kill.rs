@@ -82,7 +82,9 @@ fn kill_loop(
             "only {} of {kills} kills landed in {attempts} attempts: the workflow finishes too fast",
             stats.kills
         );
-        let jobs = (1 + rng.below(3)).to_string();
+        // From one worker to many: kills land in a single stage and amid
+        // several stages writing at once.
+        let jobs = [1, 2, 4, 8][rng.below(4) as usize].to_string();
         let mut full_args = args.to_vec();
         full_args.extend(["-q", "-j", jobs.as_str()]);
         let mut child = project
@@ -109,8 +111,11 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let kills = scaled(10, 40);
     let reference = project();
     let started = Instant::now();
+    // Eight workers although CI has two cores: the run waits on fsync (of
+    // each blob, entry and lock), not on the CPU, and eight overlap the
+    // waits (8.6 s at `-j 2`, 3.3 s at `-j 8` on the 2-core dev machine).
     reference
-        .run(&["run", "wf.toml", "--json", "-j", "2"])
+        .run(&["run", "wf.toml", "--json", "-j", "8"])
         .success();
     let full_run = started.elapsed();
     let expected = cached_outputs(&reference.path("cache"), "kill");
@@ -125,7 +130,9 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
         full_run.as_secs_f64()
     );
 
-    let resumed = project.run(&["run", "wf.toml", "--json"]).success();
+    let resumed = project
+        .run(&["run", "wf.toml", "--json", "-j", "8"])
+        .success();
     let (ran, cached, failed, skipped) = resumed.counts();
     assert_eq!((failed, skipped), (0, 0));
     assert_eq!(ran + cached, (ITEMS * 3) as u64);
@@ -167,9 +174,12 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
 }
 
 /// The run arguments of the demo workflow with its cache and out folder in
-/// `project`. By default (CI) the demo is reduced to one item at a low
-/// resolution, so that a run takes seconds in a debug build; the full demo
-/// under `TEXPRO_FULL_STRESS=1`.
+/// `project`. By default (CI) the demo is reduced so that a run takes about
+/// two seconds in a debug build instead of minutes: one item (the chair),
+/// 128-pixel views, 64-pixel exemplars, and a match that compares the
+/// agent's first two categories with two rectangles per scale (the match
+/// at its defaults was 16 of the 18 seconds). Every stage still runs on
+/// real data. The full demo under `TEXPRO_FULL_STRESS=1`.
 pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
     let mut args = vec![
         "run".to_string(),
@@ -188,6 +198,10 @@ pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
                 "stage.views.params.resolution=128",
                 "--set",
                 "stage.exemplars.params.size=64",
+                "--set",
+                "stage.match.params.max_categories=2",
+                "--set",
+                "stage.match.params.rectangles=2",
             ]
             .map(String::from),
         );
