@@ -98,6 +98,10 @@ fn four_processes_on_one_workflow_compute_each_key_once() {
     assert!(repeated.is_empty(), "computed more than once: {repeated:?}");
     assert_eq!(counts.len(), 2 * items, "every key computed");
     assert_eq!(ran as usize, 2 * items, "the processes' counts add up");
+    eprintln!(
+        "concurrency: 4 processes on one workflow and cache, {items} items, {} keys each computed once",
+        counts.len()
+    );
     project.run(&["verify", "wf.toml"]).success();
     let again = project.run(&["run", "wf.toml", "--json"]).success();
     assert_eq!(again.counts(), (0, 2 * items as u64, 0, 0));
@@ -140,6 +144,10 @@ fn two_workflows_share_one_cache_and_their_common_stages() {
         }
     }
     assert_eq!(ran as usize, 4 * items, "a and b once for both workflows");
+    eprintln!(
+        "concurrency: 2 workflows x 2 processes on one cache, {items} items, {} keys each computed once",
+        counts.len()
+    );
     project.run(&["verify", "one.toml"]).success();
     // A size cap of zero keeps what the latest run of either workflow needs.
     project
@@ -277,14 +285,19 @@ fn gc_under_a_size_cap_never_takes_what_a_running_reader_needs() {
     age_files(&project.path("cache/cas"), Duration::from_secs(7200));
     age_files(&project.path("cache/actions"), Duration::from_secs(7200));
 
-    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    // gc rounds and reader runs overlap until each side has done at least
+    // three: one gc before the readers start, or after they finish, would
+    // prove nothing about running beside them.
+    use std::sync::Arc;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+    let stop = Arc::new(AtomicBool::new(false));
+    let gc_rounds = Arc::new(AtomicUsize::new(0));
     let collector = {
-        let stop = stop.clone();
+        let (stop, gc_rounds) = (stop.clone(), gc_rounds.clone());
         let dir = project.dir.path().to_path_buf();
         std::thread::spawn(move || {
             let mut removed = 0u64;
-            let mut rounds = 0;
-            while !stop.load(std::sync::atomic::Ordering::Relaxed) || rounds == 0 {
+            while !stop.load(Ordering::Relaxed) {
                 let out = std::process::Command::new(crate::support::BIN)
                     .args(["gc", "wf.toml", "--max-size", "0"])
                     .current_dir(&dir)
@@ -302,22 +315,31 @@ fn gc_under_a_size_cap_never_takes_what_a_running_reader_needs() {
                     .and_then(|t| t.split(' ').next())
                     .and_then(|n| n.parse::<u64>().ok())
                     .unwrap_or(0);
-                rounds += 1;
+                gc_rounds.fetch_add(1, Ordering::SeqCst);
             }
-            (rounds, removed)
+            removed
         })
     };
-    for round in 0..3 {
+    let mut readers = 0;
+    while readers < 3 || gc_rounds.load(Ordering::SeqCst) < 3 {
+        assert!(
+            readers < 500,
+            "gc never finished a round beside the readers"
+        );
         let reader = spawn_run(&project, "wf.toml");
-        let summary = finished(reader, &format!("reader {round}"));
+        let summary = finished(reader, &format!("reader {readers}"));
         assert_eq!(
             summary["ran"], 0,
             "the reader lost cached work to gc: {summary}"
         );
+        readers += 1;
     }
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
-    let (rounds, removed) = collector.join().unwrap();
-    eprintln!("gc ran {rounds} times beside the readers, removing {removed} entries");
+    stop.store(true, Ordering::Relaxed);
+    let removed = collector.join().unwrap();
+    eprintln!(
+        "gc ran {} times beside {readers} reader runs, removing {removed} entries",
+        gc_rounds.load(Ordering::SeqCst)
+    );
     assert!(
         removed > 0,
         "gc had nothing to collect: the test proves nothing"

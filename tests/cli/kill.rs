@@ -174,12 +174,12 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
 }
 
 /// The run arguments of the demo workflow with its cache and out folder in
-/// `project`. By default (CI) the demo is reduced so that a run takes about
-/// two seconds in a debug build instead of minutes: one item (the chair),
-/// 128-pixel views, 64-pixel exemplars, and a match that compares the
-/// agent's first two categories with two rectangles per scale (the match
-/// at its defaults was 16 of the 18 seconds). Every stage still runs on
-/// real data. The full demo under `TEXPRO_FULL_STRESS=1`.
+/// `project`, reduced so that a run takes seconds in a debug build instead
+/// of many minutes: 128-pixel views, 64-pixel exemplars, and a match that
+/// compares the agent's first two categories with two rectangles per scale
+/// (the match at its defaults was 16 of the 18 seconds of one item). Every
+/// stage still runs on real data. By default (CI) one item, the chair;
+/// under `TEXPRO_FULL_STRESS=1` all four built-in items.
 pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
     let mut args = vec![
         "run".to_string(),
@@ -189,22 +189,21 @@ pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
         "--set".into(),
         format!("workflow.out={}", project.path("out").display()),
     ];
+    args.extend(
+        [
+            "--set",
+            "stage.views.params.resolution=128",
+            "--set",
+            "stage.exemplars.params.size=64",
+            "--set",
+            "stage.match.params.max_categories=2",
+            "--set",
+            "stage.match.params.rectangles=2",
+        ]
+        .map(String::from),
+    );
     if !crate::harness::full_stress() {
-        args.extend(
-            [
-                "--limit",
-                "1",
-                "--set",
-                "stage.views.params.resolution=128",
-                "--set",
-                "stage.exemplars.params.size=64",
-                "--set",
-                "stage.match.params.max_categories=2",
-                "--set",
-                "stage.match.params.rectangles=2",
-            ]
-            .map(String::from),
-        );
+        args.extend(["--limit", "1"].map(String::from));
     }
     args
 }
