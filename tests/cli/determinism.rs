@@ -1,12 +1,44 @@
 //! Determinism: given the workflow's seed, outputs do not depend on the
-//! thread count, the scheduling, or which run computed them.
+//! thread count, the scheduling, or which run computed them. This matters
+//! beyond tidiness: a resumed run (after a kill) must give the same bytes
+//! as an uninterrupted one, and two machines sharing a cache must agree.
 //!
-//! Where the pipeline could differ (see `tests/README.md`): parallel float
-//! reductions, which rayon groups by how work was split. The material
-//! adjoints (`par_rows_sum`, `par_rows_multi`, `par_scatter`) now reduce in
-//! a fixed order; the tests below prove it over the whole library, and prove
-//! that two runs of the available pipeline stages from empty caches, with
-//! different `-j`, write byte-identical outputs.
+//! Where the pipeline was, or still is, not deterministic given the seed:
+//!
+//! - **Parallel float reductions** (fixed). A rayon `fold`/`reduce`, or a sum
+//!   over "one chunk per thread", groups the additions by how the work was
+//!   split, so the last bits depend on the thread count (`-j`, which sizes
+//!   the pool item stages run in) and on scheduling. The material adjoints
+//!   (`material::image::par_rows_sum`, `par_rows_multi`, `par_scatter`) now
+//!   keep one accumulator per row or per one of a fixed number of bands and
+//!   add them in order; the scene renderer's adjoint (`render::shade`,
+//!   `Shaded::backward`) cut its pixels into `current_num_threads()` bands,
+//!   and now into a fixed number (`ADJOINT_BANDS`, on the `optimize`
+//!   branch). Everything else parallel writes disjoint pixels or rows
+//!   (`par_chunks_mut`) or collects in order, and reduces serially.
+//! - **Wall-clock timings in published files** (fixed). `materials.export`
+//!   wrote `timings_s` into `provenance.json` and `preview.relight` wrote
+//!   each image's render `seconds` into `relight/index.json`, so no two runs
+//!   agreed byte for byte. The timings are now notes of the cache entry
+//!   (`texpro-flow show`), which is metadata, not an output.
+//! - **Random numbers** are drawn only from `util::Rng`, seeded by
+//!   `derive_seed(workflow seed, item id, stage or part)`, never from the
+//!   thread or the clock; a per-pixel or per-texel stream is seeded by its
+//!   index, so it does not matter which thread draws it.
+//! - **Hash-map order**: `HashMap`s are used for lookups only; the one that
+//!   is iterated (UV edge adjacency) is sorted afterwards.
+//! - **Real services are not deterministic** (and cannot be made so here):
+//!   an A1111/ComfyUI server on a GPU, or a chat model, may answer the same
+//!   request with the same seed differently. The cache is what makes such a
+//!   run reproducible: the reply is stored under the request's key, and a
+//!   resumed run reuses it rather than asking again. The offline backends
+//!   (`synthetic`, `mock`) are deterministic and are what these tests use.
+//!
+//! The tests below prove the material gradients bit-identical for 1, 2, 3
+//! and 8 threads over the whole library; export and relight byte-identical
+//! over two runs; and the demo workflow (reduced, see `kill::demo_args`)
+//! byte-identical, every stage output and everything published, between
+//! `-j 1` and `-j 3` from empty caches.
 
 use crate::harness::cached_outputs;
 use crate::support::{Project, tree};

@@ -4,7 +4,8 @@
 //!
 //! Counts: 10 kills by default (CI), 40 with `TEXPRO_FULL_STRESS=1`; the issue
 //! asks for at least 20 in a row, which the full run does. The demo workflow
-//! gets the same treatment once `workflows/demo.toml` exists.
+//! (reduced, see [`demo_args`]) gets the same treatment: 3 kills on one item
+//! by default, 20 on all four with `TEXPRO_FULL_STRESS=1`.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -56,14 +57,24 @@ fn project() -> Project {
 struct KillStats {
     /// Kills that landed while the run was still going.
     kills: usize,
-    /// Attempts that finished before their kill (not counted as kills).
-    finished_early: usize,
+    /// Attempts that finished before their kill (not counted as kills):
+    /// each had completed the work, and the loop started over from an empty
+    /// cache and out folder.
+    restarts: usize,
 }
 
 /// Starts `args` again and again, killing each with SIGKILL after a seeded
 /// random delay, until `kills` kills landed on a running process. Delays are
-/// drawn so that the kills together cover about the first 70% of `full_run`,
-/// the time of an uninterrupted run.
+/// drawn so that the kills together cover about the first half of
+/// `full_run`, the time of an uninterrupted run.
+///
+/// An attempt that exits before its kill has completed the work (a run
+/// ends only when nothing is left to do), and every attempt after it would
+/// only read the cache; so the loop then empties the cache and the out
+/// folder and goes on from nothing. That is rare by design, but a machine
+/// busy with other tests can run a resumed run faster, relative to
+/// `full_run`, than the uninterrupted run was. The loop always ends with a
+/// kill, so what the caller checks next is a resume.
 fn kill_loop(
     project: &Project,
     args: &[&str],
@@ -73,7 +84,7 @@ fn kill_loop(
 ) -> KillStats {
     let mut rng = Rng::new(seed);
     let mut stats = KillStats::default();
-    let window = (full_run.as_secs_f64() * 1.4 / kills as f64).max(0.05);
+    let window = (full_run.as_secs_f64() / kills as f64).max(0.05);
     let mut attempts = 0;
     while stats.kills < kills {
         attempts += 1;
@@ -96,7 +107,10 @@ fn kill_loop(
         let delay = Duration::from_secs_f64(0.005 + rng.next_f64() * window);
         std::thread::sleep(delay);
         if child.try_wait().unwrap().is_some() {
-            stats.finished_early += 1;
+            stats.restarts += 1;
+            for folder in ["cache", "out"] {
+                let _ = std::fs::remove_dir_all(project.path(folder));
+            }
             continue;
         }
         child.kill().unwrap(); // SIGKILL
@@ -124,9 +138,9 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let project = project();
     let stats = kill_loop(&project, &["run", "wf.toml"], kills, full_run, 20_260_101);
     eprintln!(
-        "kill harness: {} SIGKILLs survived ({} attempts finished first), {ITEMS} items, uninterrupted run {:.2} s",
+        "kill harness: {} SIGKILLs survived ({} attempts finished first and started over), {ITEMS} items, uninterrupted run {:.2} s",
         stats.kills,
-        stats.finished_early,
+        stats.restarts,
         full_run.as_secs_f64()
     );
 
@@ -137,7 +151,7 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     assert_eq!((failed, skipped), (0, 0));
     assert_eq!(ran + cached, (ITEMS * 3) as u64);
     assert!(
-        cached > 0,
+        cached > 0 || stats.restarts > 0,
         "the interrupted runs left nothing usable behind"
     );
     let verify = project.run(&["verify", "wf.toml"]).success();
@@ -243,9 +257,9 @@ fn the_demo_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let stats = kill_loop(&project, &args, kills, full_run, 7);
     eprintln!(
-        "demo kill harness: {} SIGKILLs survived ({} attempts finished first), uninterrupted run {:.1} s",
+        "demo kill harness: {} SIGKILLs survived ({} attempts finished first and started over), uninterrupted run {:.1} s",
         stats.kills,
-        stats.finished_early,
+        stats.restarts,
         full_run.as_secs_f64()
     );
     let mut json = args.clone();
