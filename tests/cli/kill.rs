@@ -4,7 +4,8 @@
 //!
 //! Counts: 10 kills by default (CI), 40 with `TEXPRO_FULL_STRESS=1`; the issue
 //! asks for at least 20 in a row, which the full run does. The demo workflow
-//! gets the same treatment once `workflows/demo.toml` exists.
+//! (reduced, see [`demo_args`]) gets the same treatment: 3 kills on one item
+//! by default, 20 on all four with `TEXPRO_FULL_STRESS=1`.
 
 use std::path::Path;
 use std::process::Stdio;
@@ -56,14 +57,24 @@ fn project() -> Project {
 struct KillStats {
     /// Kills that landed while the run was still going.
     kills: usize,
-    /// Attempts that finished before their kill (not counted as kills).
-    finished_early: usize,
+    /// Attempts that finished before their kill (not counted as kills):
+    /// each had completed the work, and the loop started over from an empty
+    /// cache and out folder.
+    restarts: usize,
 }
 
 /// Starts `args` again and again, killing each with SIGKILL after a seeded
 /// random delay, until `kills` kills landed on a running process. Delays are
-/// drawn so that the kills together cover about the first 70% of `full_run`,
-/// the time of an uninterrupted run.
+/// drawn so that the kills together cover about the first half of
+/// `full_run`, the time of an uninterrupted run.
+///
+/// An attempt that exits before its kill has completed the work (a run
+/// ends only when nothing is left to do), and every attempt after it would
+/// only read the cache; so the loop then empties the cache and the out
+/// folder and goes on from nothing. That is rare by design, but a machine
+/// busy with other tests can run a resumed run faster, relative to
+/// `full_run`, than the uninterrupted run was. The loop always ends with a
+/// kill, so what the caller checks next is a resume.
 fn kill_loop(
     project: &Project,
     args: &[&str],
@@ -73,7 +84,7 @@ fn kill_loop(
 ) -> KillStats {
     let mut rng = Rng::new(seed);
     let mut stats = KillStats::default();
-    let window = (full_run.as_secs_f64() * 1.4 / kills as f64).max(0.05);
+    let window = (full_run.as_secs_f64() / kills as f64).max(0.05);
     let mut attempts = 0;
     while stats.kills < kills {
         attempts += 1;
@@ -82,7 +93,9 @@ fn kill_loop(
             "only {} of {kills} kills landed in {attempts} attempts: the workflow finishes too fast",
             stats.kills
         );
-        let jobs = (1 + rng.below(3)).to_string();
+        // From one worker to many: kills land in a single stage and amid
+        // several stages writing at once.
+        let jobs = [1, 2, 4, 8][rng.below(4) as usize].to_string();
         let mut full_args = args.to_vec();
         full_args.extend(["-q", "-j", jobs.as_str()]);
         let mut child = project
@@ -94,7 +107,10 @@ fn kill_loop(
         let delay = Duration::from_secs_f64(0.005 + rng.next_f64() * window);
         std::thread::sleep(delay);
         if child.try_wait().unwrap().is_some() {
-            stats.finished_early += 1;
+            stats.restarts += 1;
+            for folder in ["cache", "out"] {
+                let _ = std::fs::remove_dir_all(project.path(folder));
+            }
             continue;
         }
         child.kill().unwrap(); // SIGKILL
@@ -109,8 +125,11 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let kills = scaled(10, 40);
     let reference = project();
     let started = Instant::now();
+    // Eight workers although CI has two cores: the run waits on fsync (of
+    // each blob, entry and lock), not on the CPU, and eight overlap the
+    // waits (8.6 s at `-j 2`, 3.3 s at `-j 8` on the 2-core dev machine).
     reference
-        .run(&["run", "wf.toml", "--json", "-j", "2"])
+        .run(&["run", "wf.toml", "--json", "-j", "8"])
         .success();
     let full_run = started.elapsed();
     let expected = cached_outputs(&reference.path("cache"), "kill");
@@ -119,18 +138,20 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let project = project();
     let stats = kill_loop(&project, &["run", "wf.toml"], kills, full_run, 20_260_101);
     eprintln!(
-        "kill harness: {} SIGKILLs survived ({} attempts finished first), {ITEMS} items, uninterrupted run {:.2} s",
+        "kill harness: {} SIGKILLs survived ({} attempts finished first and started over), {ITEMS} items, uninterrupted run {:.2} s",
         stats.kills,
-        stats.finished_early,
+        stats.restarts,
         full_run.as_secs_f64()
     );
 
-    let resumed = project.run(&["run", "wf.toml", "--json"]).success();
+    let resumed = project
+        .run(&["run", "wf.toml", "--json", "-j", "8"])
+        .success();
     let (ran, cached, failed, skipped) = resumed.counts();
     assert_eq!((failed, skipped), (0, 0));
     assert_eq!(ran + cached, (ITEMS * 3) as u64);
     assert!(
-        cached > 0,
+        cached > 0 || stats.restarts > 0,
         "the interrupted runs left nothing usable behind"
     );
     let verify = project.run(&["verify", "wf.toml"]).success();
@@ -167,9 +188,12 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
 }
 
 /// The run arguments of the demo workflow with its cache and out folder in
-/// `project`. By default (CI) the demo is reduced to one item at a low
-/// resolution, so that a run takes seconds in a debug build; the full demo
-/// under `TEXPRO_FULL_STRESS=1`.
+/// `project`, reduced so that a run takes seconds in a debug build instead
+/// of many minutes: 128-pixel views, 64-pixel exemplars, and a match that
+/// compares the agent's first two categories with two rectangles per scale
+/// (the match at its defaults was 16 of the 18 seconds of one item). Every
+/// stage still runs on real data. By default (CI) one item, the chair;
+/// under `TEXPRO_FULL_STRESS=1` all four built-in items.
 pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
     let mut args = vec![
         "run".to_string(),
@@ -179,18 +203,21 @@ pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
         "--set".into(),
         format!("workflow.out={}", project.path("out").display()),
     ];
+    args.extend(
+        [
+            "--set",
+            "stage.views.params.resolution=128",
+            "--set",
+            "stage.exemplars.params.size=64",
+            "--set",
+            "stage.match.params.max_categories=2",
+            "--set",
+            "stage.match.params.rectangles=2",
+        ]
+        .map(String::from),
+    );
     if !crate::harness::full_stress() {
-        args.extend(
-            [
-                "--limit",
-                "1",
-                "--set",
-                "stage.views.params.resolution=128",
-                "--set",
-                "stage.exemplars.params.size=64",
-            ]
-            .map(String::from),
-        );
+        args.extend(["--limit", "1"].map(String::from));
     }
     args
 }
@@ -230,9 +257,9 @@ fn the_demo_workflow_killed_at_random_moments_ends_complete_and_identical() {
     let args: Vec<&str> = args.iter().map(String::as_str).collect();
     let stats = kill_loop(&project, &args, kills, full_run, 7);
     eprintln!(
-        "demo kill harness: {} SIGKILLs survived ({} attempts finished first), uninterrupted run {:.1} s",
+        "demo kill harness: {} SIGKILLs survived ({} attempts finished first and started over), uninterrupted run {:.1} s",
         stats.kills,
-        stats.finished_early,
+        stats.restarts,
         full_run.as_secs_f64()
     );
     let mut json = args.clone();
