@@ -32,7 +32,7 @@ crate::stage_params! {
 impl StageKind for LibraryExemplars {
     type Params = LibraryExemplarsParams;
     const KIND: &'static str = "library.exemplars";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Renders every procedural material of the library (embedded, plus the workflow's material folders) as a flat DiffMat exemplar: camera and point light above a plane, GGX. Output `exemplars`: `<name>.png` per material and `index.json`.";
     const SCOPE: Scope = Scope::Run;
 
