@@ -138,6 +138,11 @@ pub enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
+    /// Evaluations that need no AI service.
+    Eval {
+        #[command(subcommand)]
+        command: EvalCommand,
+    },
     /// Remove what no entry needs; with --max-size, least recently used entries
     /// too (never what the latest run of a workflow needs).
     Gc {
@@ -184,6 +189,35 @@ pub enum MaterialsCommand {
         iters: usize,
         #[arg(long, default_value_t = 128)]
         size: usize,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+pub enum EvalCommand {
+    /// Render known library materials (perturbed) on a mesh with the fit's
+    /// renderer, fit them back from the library's, and report masked PSNR in
+    /// the fitted views and in held-out views under held-out light.
+    Recover {
+        /// The mesh (OBJ or glTF); repeat for several.
+        #[arg(long, required = true)]
+        mesh: Vec<PathBuf>,
+        /// Hidden materials: `part=material,...` (others picked by part name).
+        #[arg(long, value_delimiter = ',', value_name = "PART=MATERIAL,..")]
+        parts_materials: Vec<String>,
+        /// Write one row per part: `mesh,part,material,...,fit_psnr,relit_psnr,...`.
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+        /// Write reference, start, fitted and relit images per mesh here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Largest move of each hidden normalised parameter.
+        #[arg(long, default_value_t = 0.1)]
+        perturb: f32,
+        /// Start from another material of the same category.
+        #[arg(long)]
+        start_from_other: bool,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -287,6 +321,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         Command::Gc { workflow, max_size } => cmd_gc(&workflow, max_size.as_deref()),
         Command::Materials { command } => cmd_materials(&cli.materials, command),
         Command::Bench { command } => cmd_bench(&cli.materials, command),
+        Command::Eval { command } => cmd_eval(&cli.materials, command),
     };
     Ok(code)
 }
@@ -845,6 +880,56 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 Err(code) => return code,
             };
             match crate::material::commands::bench(&library, &mut std::io::stdout().lock()) {
+                Ok(()) => 0,
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
+    }
+}
+
+fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
+    let library = match library(dirs) {
+        Ok(library) => library,
+        Err(code) => return code,
+    };
+    match command {
+        EvalCommand::Recover {
+            mesh,
+            parts_materials,
+            csv,
+            out,
+            perturb,
+            start_from_other,
+            seed,
+        } => {
+            let mut assignments = Vec::new();
+            for pair in &parts_materials {
+                let Some((part, material)) = pair.split_once('=') else {
+                    eprintln!("error: `{pair}`: expected PART=MATERIAL");
+                    return EXIT_INVALID;
+                };
+                assignments.push((part.trim().to_string(), material.trim().to_string()));
+            }
+            let args = crate::eval::command::RecoverArgs {
+                meshes: mesh,
+                options: crate::eval::recover::RecoverOptions {
+                    assignments,
+                    perturb,
+                    start_from_other,
+                    seed,
+                    ..Default::default()
+                },
+                csv,
+                out,
+            };
+            match crate::eval::command::recover_command(
+                &args,
+                &library,
+                &mut std::io::stdout().lock(),
+            ) {
                 Ok(()) => 0,
                 Err(err) => {
                     eprintln!("error: {err}");

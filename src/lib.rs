@@ -19,6 +19,7 @@ pub mod agent;
 pub mod cache;
 pub mod cli;
 pub mod dataset;
+pub mod eval;
 pub mod exec;
 pub mod export;
 pub mod features;

@@ -1,1 +1,9 @@
-//! Losses, Adam and schedules for fitting materials and lights.
+//! Losses, Adam and schedules for fitting materials and lights, and the fit
+//! itself: [`loss`] is the paper's objective (eq. 2-6), [`adam`] and
+//! [`schedule`] the optimiser, and [`fit`] the two-stage optimisation of
+//! section 3.5 over the scene renderer of [`crate::render`].
+
+pub mod adam;
+pub mod fit;
+pub mod loss;
+pub mod schedule;

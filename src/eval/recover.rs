@@ -1,0 +1,618 @@
+//! The synthetic recovery check (`texpro-flow eval recover`): can the fit
+//! find materials it is shown, with no AI service in the loop?
+//!
+//! For a mesh, every part gets a hidden library material (given, or picked by
+//! keywords in the part's name, see [`pick_material`]) whose normalised
+//! parameters are moved by up to [`RecoverOptions::perturb`] at random. The
+//! hidden materials are rendered with the scene renderer of the fit, in the
+//! views `views.select` would choose (at the working resolution), under the
+//! adaptive room's lights with random colours and strengths
+//! ([`RecoverOptions::light_jitter`] in log intensity per channel). The fit
+//! then starts from the unperturbed library material (or from another
+//! material of the same category) and from the room's default lights, at the
+//! hidden UV scale, and runs its two stages.
+//!
+//! Two figures per part, both masked PSNR in display values:
+//! - `fit_psnr`: fitted vs reference render, in the part's own view, with the
+//!   fitted lights;
+//! - `relit_psnr`: fitted vs hidden materials, both rendered in held-out views
+//!   (candidates the selection did not choose) under held-out lights (three
+//!   free-standing area lights of other positions, sizes and colours, see
+//!   [`held_out_lights`]), over every held-out pixel of the part.
+
+use std::io::Write;
+use std::time::{Duration, Instant};
+
+use glam::Vec3;
+use serde::{Deserialize, Serialize};
+
+use crate::features::FeatureExtractor;
+use crate::geometry::render::{part_mask, part_pixel_counts};
+use crate::geometry::views::{DEFAULT_PIXEL_THRESHOLD, ViewGrid, select_views};
+use crate::geometry::{Bounds, Mesh};
+use crate::material::graph::{Graph, Maps};
+use crate::material::library::Library;
+use crate::optim::fit::{FitOptions, FitPart, FitView, LossCurve, fit};
+use crate::optim::loss::{PartMask, ViewTarget, masked_psnr};
+use crate::render::prepare::{PreparedView, RenderOptions};
+use crate::render::scene::{AreaLight, RoomOptions, Scene};
+use crate::render::scene_renderer::{DisplayImage, SceneRenderer};
+use crate::render::texture::Texture;
+use crate::util::{Rng, derive_seed};
+
+/// Settings of a recovery check.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct RecoverOptions {
+    /// `(part, material)` pairs; parts not listed get [`pick_material`]'s.
+    pub assignments: Vec<(String, String)>,
+    /// Each hidden normalised parameter is up to this far from the library's.
+    pub perturb: f32,
+    /// Start from another material of the hidden one's category.
+    pub start_from_other: bool,
+    /// Log-intensity jitter (per channel) of the reference lights.
+    pub light_jitter: f32,
+    /// Tiles per UV unit of every part (known to the fit).
+    pub uv_scale: f32,
+    /// Side of the square views of the fit.
+    pub resolution: u32,
+    /// Held-out views to relight.
+    pub held_out_views: usize,
+    pub fit: FitOptions,
+    pub render: RenderOptions,
+    pub room: RoomOptions,
+    pub seed: u64,
+}
+
+/// A perturbation of a tenth of each parameter's range keeps every library
+/// material recognisably itself (a different stone, not a different kind of
+/// stone) while moving every map visibly; 256^2 views are the fit's working
+/// resolution.
+impl Default for RecoverOptions {
+    fn default() -> Self {
+        RecoverOptions {
+            assignments: Vec::new(),
+            perturb: 0.1,
+            start_from_other: false,
+            light_jitter: 0.3,
+            uv_scale: 2.0,
+            resolution: 256,
+            held_out_views: 3,
+            fit: FitOptions::default(),
+            render: RenderOptions::default(),
+            room: RoomOptions::default(),
+            seed: 0,
+        }
+    }
+}
+
+/// Why a recovery check failed.
+#[derive(Debug, thiserror::Error)]
+pub enum RecoverError {
+    #[error("no material called `{0}` in the library")]
+    UnknownMaterial(String),
+    #[error("the mesh has no part called `{0}`")]
+    UnknownPart(String),
+    #[error("the library has no material for part `{0}`")]
+    EmptyLibrary(String),
+    #[error("no view of the mesh shows any part")]
+    NothingVisible,
+    #[error(transparent)]
+    Geometry(#[from] crate::geometry::GeometryError),
+    #[error(transparent)]
+    Prepare(#[from] crate::render::prepare::PrepareError),
+    #[error(transparent)]
+    Fit(#[from] crate::optim::fit::FitError),
+    #[error(transparent)]
+    Features(#[from] crate::features::FeatureError),
+}
+
+/// The figures of one part.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PartRecovery {
+    pub part: String,
+    /// The hidden material.
+    pub material: String,
+    /// The material the fit started from.
+    pub start: String,
+    /// Candidate index of its fitted view, if any.
+    pub view: Option<usize>,
+    /// Its pixels in that view.
+    pub pixels: usize,
+    /// Masked PSNR at the start and after the fit, in its view.
+    pub start_psnr: f64,
+    pub fit_psnr: f64,
+    /// Masked PSNR in the held-out views under held-out light (NaN if it is
+    /// not visible there).
+    pub relit_psnr: f64,
+    /// Mean absolute normalised parameter error before and after.
+    pub start_param_error: f64,
+    pub param_error: f64,
+}
+
+/// Everything a recovery check measured.
+#[derive(Debug, Clone, Serialize)]
+pub struct RecoverReport {
+    pub parts: Vec<PartRecovery>,
+    /// Candidate indices of the fitted and the held-out views.
+    pub views: Vec<usize>,
+    pub held_out: Vec<usize>,
+    pub curve: LossCurve,
+    pub best_iteration: usize,
+    /// Wall time of the fit alone, and of everything.
+    pub fit_time: Duration,
+    pub total_time: Duration,
+    /// Hidden and fitted light radiances.
+    pub true_lights: Vec<[f32; 3]>,
+    pub fitted_lights: Vec<[f32; 3]>,
+    /// Per fitted view, then per held-out view: reference and fitted renders.
+    #[serde(skip)]
+    pub images: Vec<(String, DisplayImage)>,
+}
+
+/// Keywords in part names and the category they suggest (lowercase, first match).
+const KEYWORDS: &[(&str, &str)] = &[
+    ("wood", "wood"),
+    ("venge", "wood"),
+    ("desk", "wood"),
+    ("table", "wood"),
+    ("feet", "wood"),
+    ("shoe", "wood"),
+    ("leg", "wood"),
+    ("plast", "plastic"),
+    ("rubber", "plastic"),
+    ("metal", "metal"),
+    ("brushed", "metal"),
+    ("chrome", "metal"),
+    ("button", "metal"),
+    ("chandelier", "metal"),
+    ("glass", "ceramic"),
+    ("surround", "leather"),
+    ("sit", "leather"),
+    ("back", "leather"),
+    ("cloth", "fabric"),
+    ("cushion", "fabric"),
+    ("seat", "fabric"),
+    ("armrest", "fabric"),
+    ("coverlet", "fabric"),
+    ("pillow", "fabric"),
+    ("mattress", "fabric"),
+    ("lamp", "fabric"),
+];
+
+/// Categories drawn from for names no keyword matches.
+const FALLBACK: &[&str] = &["wood", "fabric", "leather", "metal", "plastic"];
+
+/// A material for part `name`: a category from [`KEYWORDS`] (or drawn from
+/// [`FALLBACK`] by the name's hash), then a material of that category drawn
+/// by the name's hash.
+pub fn pick_material<'l>(library: &'l Library, name: &str, seed: u64) -> Option<&'l Graph> {
+    let lower = name.to_lowercase();
+    let h = derive_seed(&[&seed.to_le_bytes(), name.as_bytes()]);
+    let category = KEYWORDS
+        .iter()
+        .find(|(k, _)| lower.contains(k))
+        .map(|(_, c)| *c)
+        .unwrap_or(FALLBACK[(h % FALLBACK.len() as u64) as usize]);
+    let pool: Vec<&Graph> = library.in_category(category).map(|e| &e.graph).collect();
+    let pool = if pool.is_empty() {
+        library.materials().iter().map(|e| &e.graph).collect()
+    } else {
+        pool
+    };
+    (!pool.is_empty()).then(|| pool[((h >> 17) % pool.len() as u64) as usize])
+}
+
+/// Three free-standing lights the fit never sees, in the adaptive room of
+/// `bounds`: a warm key light high at the front right, a cool fill low at the
+/// back left, and a small neutral light off-centre above.
+pub fn held_out_lights(bounds: &Bounds) -> Vec<AreaLight> {
+    let s = bounds.extent().max_element().max(1e-3);
+    let c = bounds.center();
+    let top = bounds.max.y;
+    let specs = [
+        (
+            "key",
+            Vec3::new(0.9, top - c.y + 0.4 * s, 0.7),
+            0.4,
+            [1.0, 0.78, 0.55],
+            2.0,
+        ),
+        (
+            "fill",
+            Vec3::new(-0.9, 0.1 * s, -0.6),
+            0.6,
+            [0.55, 0.7, 1.0],
+            0.8,
+        ),
+        (
+            "spot",
+            Vec3::new(-0.3, top - c.y + 0.9 * s, 0.4),
+            0.2,
+            [1.0, 1.0, 1.0],
+            1.0,
+        ),
+    ];
+    specs
+        .iter()
+        .map(|&(name, offset, side, tint, irradiance)| {
+            let position = c + Vec3::new(offset.x * s, offset.y, offset.z * s);
+            let to_centre = c - position;
+            let area = (side * s) * (side * s);
+            // The irradiance it alone gives at the centre, facing it.
+            let radiance = irradiance * to_centre.length_squared() / area;
+            AreaLight::square(
+                name,
+                position,
+                to_centre,
+                side * s,
+                tint.map(|t| t * radiance),
+            )
+        })
+        .collect()
+}
+
+/// The views the fit uses and their part assignment: the selection of
+/// `views.select` at the working resolution (its threshold scaled with the
+/// image area).
+struct Views {
+    candidates: Vec<crate::geometry::views::CandidateView>,
+    selected: Vec<usize>,
+    /// Per part, the index into `selected`.
+    assigned: Vec<Option<usize>>,
+    held_out: Vec<usize>,
+}
+
+fn choose_views(
+    mesh: &Mesh,
+    renderer: &SceneRenderer<'_>,
+    options: &RecoverOptions,
+) -> Result<Views, RecoverError> {
+    let grid = ViewGrid {
+        resolution: options.resolution,
+        ..ViewGrid::default()
+    };
+    let (centre, radius) = mesh.bounding_sphere();
+    let candidates = grid.candidates(centre, radius)?;
+    let parts = mesh.parts.len();
+    let mut counts = vec![vec![0u64; candidates.len()]; parts];
+    for v in &candidates {
+        let ids = part_mask(mesh, &renderer.geometry.mesh_bvh, &v.camera);
+        for (p, c) in part_pixel_counts(&ids, parts).into_iter().enumerate() {
+            counts[p][v.index] = c;
+        }
+    }
+    let area = f64::from(options.resolution).powi(2)
+        / f64::from(crate::geometry::views::DEFAULT_RESOLUTION).powi(2);
+    let threshold = ((DEFAULT_PIXEL_THRESHOLD as f64 * area).round() as u64).max(1);
+    let selection = select_views(&counts, grid.front_index(), threshold);
+    let assigned = selection
+        .parts
+        .iter()
+        .map(|a| {
+            a.view
+                .and_then(|v| selection.views.iter().position(|&s| s == v))
+        })
+        .collect();
+    // Held-out views: greedily, the unselected candidate adding the most
+    // pixels of parts the held-out set shows least so far.
+    let mut held_out: Vec<usize> = Vec::new();
+    let mut seen = vec![0u64; parts];
+    for _ in 0..options.held_out_views {
+        let best = (0..candidates.len())
+            .filter(|v| !selection.views.contains(v) && !held_out.contains(v))
+            .max_by_key(|&v| {
+                (0..parts)
+                    .map(|p| counts[p][v].min(threshold.saturating_mul(4).saturating_sub(seen[p])))
+                    .sum::<u64>()
+            });
+        let Some(v) = best else { break };
+        for p in 0..parts {
+            seen[p] += counts[p][v];
+        }
+        held_out.push(v);
+    }
+    Ok(Views {
+        candidates,
+        selected: selection.views,
+        assigned,
+        held_out,
+    })
+}
+
+/// The normalised params of `graph` moved by up to `amount` each.
+fn perturbed(graph: &Graph, amount: f32, rng: &mut Rng) -> Graph {
+    let mut g = graph.clone();
+    let p: Vec<f32> = graph
+        .params()
+        .iter()
+        .map(|&v| (v + rng.range_f32(-amount, amount)).clamp(0.0, 1.0))
+        .collect();
+    g.set_params(&p).expect("same graph, same param count");
+    g
+}
+
+fn param_error(a: &Graph, b: &Graph) -> f64 {
+    let (pa, pb) = (a.params(), b.params());
+    if pa.len() != pb.len() || pa.is_empty() {
+        return f64::NAN;
+    }
+    pa.iter()
+        .zip(&pb)
+        .map(|(x, y)| f64::from((x - y).abs()))
+        .sum::<f64>()
+        / pa.len() as f64
+}
+
+/// Masks of every part seen in `view`.
+fn part_masks(view: &PreparedView, parts: usize) -> Vec<Option<PartMask>> {
+    (0..parts)
+        .map(|p| {
+            let inside = view
+                .part_ids
+                .iter()
+                .map(|&id| id as usize == p + 1)
+                .collect();
+            PartMask::new(p, inside, view.width())
+        })
+        .collect()
+}
+
+/// Background of the references (and so of every comparison image).
+const BACKGROUND: [f32; 3] = [0.2, 0.2, 0.2];
+
+/// Runs the check on `mesh` (see the module docs).
+pub fn recover(
+    mesh: &Mesh,
+    library: &Library,
+    extractor: &dyn FeatureExtractor,
+    options: &RecoverOptions,
+    mut progress: impl FnMut(usize, f64),
+) -> Result<RecoverReport, RecoverError> {
+    let start_time = Instant::now();
+    let parts = mesh.parts.len();
+    for (part, _) in &options.assignments {
+        if !mesh.parts.iter().any(|p| &p.name == part) {
+            return Err(RecoverError::UnknownPart(part.clone()));
+        }
+    }
+    let mut rng = Rng::new(derive_seed(&[b"recover", &options.seed.to_le_bytes()]));
+    let mut library_graphs = Vec::with_capacity(parts);
+    for part in &mesh.parts {
+        let graph = match options.assignments.iter().find(|(p, _)| *p == part.name) {
+            Some((_, m)) => {
+                &library
+                    .get(m)
+                    .ok_or_else(|| RecoverError::UnknownMaterial(m.clone()))?
+                    .graph
+            }
+            None => pick_material(library, &part.name, options.seed)
+                .ok_or_else(|| RecoverError::EmptyLibrary(part.name.clone()))?,
+        };
+        library_graphs.push(graph.clone());
+    }
+    let truth: Vec<Graph> = library_graphs
+        .iter()
+        .map(|g| perturbed(g, options.perturb, &mut rng))
+        .collect();
+    let starts: Vec<Graph> = library_graphs
+        .iter()
+        .map(|g| {
+            if !options.start_from_other {
+                return g.clone();
+            }
+            let others: Vec<&Graph> = library
+                .in_category(&g.meta.category)
+                .map(|e| &e.graph)
+                .filter(|o| o.meta.name != g.meta.name)
+                .collect();
+            if others.is_empty() {
+                g.clone()
+            } else {
+                others[rng.below(others.len() as u64) as usize].clone()
+            }
+        })
+        .collect();
+    let bounds = mesh.bounds().ok_or(RecoverError::NothingVisible)?;
+    let scene = Scene::adaptive(&bounds, &options.room);
+    let renderer = SceneRenderer::new(mesh, &scene, &options.render)?;
+    let views = choose_views(mesh, &renderer, options)?;
+    if views.selected.is_empty() {
+        return Err(RecoverError::NothingVisible);
+    }
+    let true_lights: Vec<[f32; 3]> = scene
+        .radiances()
+        .iter()
+        .map(|r| {
+            r.map(|v| {
+                v * rng
+                    .range_f32(-options.light_jitter, options.light_jitter)
+                    .exp()
+            })
+        })
+        .collect();
+    let size = options.fit.map_size;
+    let true_maps: Vec<Maps> = truth.iter().map(|g| g.evaluate(size)).collect();
+    let true_tex: Vec<Texture> = true_maps.iter().map(Texture::from_maps).collect();
+    let scales = vec![options.uv_scale; parts];
+    let res = options.resolution as usize;
+    let bg = DisplayImage::filled(res, res, BACKGROUND);
+    let mut images = Vec::new();
+
+    let mut fit_views = Vec::with_capacity(views.selected.len());
+    let mut masks_of_view = Vec::new();
+    for (i, &v) in views.selected.iter().enumerate() {
+        let prepared = renderer.prepare(&views.candidates[v].camera);
+        let reference =
+            renderer.render_textures(&prepared, &true_tex, &scales, Some(&true_lights), &bg);
+        let all = part_masks(&prepared, parts);
+        let masks: Vec<PartMask> = (0..parts)
+            .filter(|&p| views.assigned[p] == Some(i))
+            .filter_map(|p| all[p].clone())
+            .collect();
+        images.push((format!("view_{v}_reference"), reference.clone()));
+        let target = ViewTarget::new(reference, masks.clone(), extractor, options.fit.gram_size)?;
+        masks_of_view.push(masks);
+        fit_views.push(FitView {
+            view: prepared,
+            target,
+        });
+    }
+    let fit_parts: Vec<FitPart> = (0..parts)
+        .map(|p| FitPart {
+            graph: starts[p].clone(),
+            uv_scale: options.uv_scale,
+            view: views.assigned[p],
+        })
+        .collect();
+    let start_tex: Vec<Texture> = starts
+        .iter()
+        .map(|g| Texture::from_maps(&g.evaluate(size)))
+        .collect();
+    let fit_start = Instant::now();
+    let result = fit(
+        &fit_views,
+        &fit_parts,
+        &scene.radiances(),
+        extractor,
+        &options.fit,
+        |it, t| progress(it, t.total),
+    )?;
+    let fit_time = fit_start.elapsed();
+    let fitted_tex: Vec<Texture> = result
+        .graphs
+        .iter()
+        .map(|g| Texture::from_maps(&g.evaluate(size)))
+        .collect();
+
+    let mut reports: Vec<PartRecovery> = (0..parts)
+        .map(|p| PartRecovery {
+            part: mesh.parts[p].name.clone(),
+            material: truth[p].meta.name.clone(),
+            start: starts[p].meta.name.clone(),
+            view: views.assigned[p].map(|i| views.selected[i]),
+            pixels: 0,
+            start_psnr: f64::NAN,
+            fit_psnr: f64::NAN,
+            relit_psnr: f64::NAN,
+            start_param_error: param_error(&starts[p], &truth[p]),
+            param_error: param_error(&result.graphs[p], &truth[p]),
+        })
+        .collect();
+    for (i, fv) in fit_views.iter().enumerate() {
+        let v = views.selected[i];
+        let fitted =
+            renderer.render_textures(&fv.view, &fitted_tex, &scales, Some(&result.radiance), &bg);
+        let initial =
+            renderer.render_textures(&fv.view, &start_tex, &scales, Some(&scene.radiances()), &bg);
+        for mask in &masks_of_view[i] {
+            let r = &mut reports[mask.part];
+            r.pixels = mask.count;
+            r.fit_psnr = masked_psnr(&fitted, &fv.target.reference, mask);
+            r.start_psnr = masked_psnr(&initial, &fv.target.reference, mask);
+        }
+        images.push((format!("view_{v}_fitted"), fitted));
+        images.push((format!("view_{v}_start"), initial));
+    }
+    // Relighting: squared errors summed over every held-out view per part.
+    let mut relit_scene = scene.clone();
+    relit_scene.lights = held_out_lights(&bounds);
+    let relit_renderer = SceneRenderer::new(mesh, &relit_scene, &options.render)?;
+    let mut se = vec![0.0f64; parts];
+    let mut n = vec![0usize; parts];
+    for &v in &views.held_out {
+        let prepared = relit_renderer.prepare(&views.candidates[v].camera);
+        let truth_img = relit_renderer.render_textures(&prepared, &true_tex, &scales, None, &bg);
+        let fitted_img = relit_renderer.render_textures(&prepared, &fitted_tex, &scales, None, &bg);
+        for mask in part_masks(&prepared, parts).into_iter().flatten() {
+            let psnr = masked_psnr(&fitted_img, &truth_img, &mask);
+            let mse = 10f64.powf(-psnr / 10.0);
+            se[mask.part] += mse * mask.count as f64;
+            n[mask.part] += mask.count;
+        }
+        images.push((format!("held_out_{v}_truth"), truth_img));
+        images.push((format!("held_out_{v}_fitted"), fitted_img));
+    }
+    for p in 0..parts {
+        if n[p] > 0 {
+            let mse = se[p] / n[p] as f64;
+            reports[p].relit_psnr = if mse > 0.0 {
+                -10.0 * mse.log10()
+            } else {
+                f64::INFINITY
+            };
+        }
+    }
+    Ok(RecoverReport {
+        parts: reports,
+        views: views.selected,
+        held_out: views.held_out,
+        curve: result.curve,
+        best_iteration: result.best_iteration,
+        fit_time,
+        total_time: start_time.elapsed(),
+        true_lights,
+        fitted_lights: result.radiance,
+        images,
+    })
+}
+
+/// Prints the per-part table.
+pub fn print_table(name: &str, report: &RecoverReport, out: &mut dyn Write) -> std::io::Result<()> {
+    writeln!(
+        out,
+        "{name}: views {:?}, held out {:?}, fit {:.1} s (best iteration {}), total {:.1} s",
+        report.views,
+        report.held_out,
+        report.fit_time.as_secs_f64(),
+        report.best_iteration,
+        report.total_time.as_secs_f64()
+    )?;
+    writeln!(
+        out,
+        "  {:<18} {:<24} {:>4} {:>6} {:>10} {:>9} {:>11} {:>9}",
+        "part", "material", "view", "pixels", "start_psnr", "fit_psnr", "relit_psnr", "param_err"
+    )?;
+    for p in &report.parts {
+        writeln!(
+            out,
+            "  {:<18} {:<24} {:>4} {:>6} {:>10.2} {:>9.2} {:>11.2} {:>9.3}",
+            p.part,
+            p.material,
+            p.view.map_or("-".into(), |v| v.to_string()),
+            p.pixels,
+            p.start_psnr,
+            p.fit_psnr,
+            p.relit_psnr,
+            p.param_error
+        )?;
+    }
+    Ok(())
+}
+
+/// The CSV header of [`csv_rows`].
+pub const CSV_HEADER: &str = "mesh,part,material,start,view,pixels,start_psnr,fit_psnr,relit_psnr,start_param_error,param_error,fit_seconds";
+
+/// One CSV row per part.
+pub fn csv_rows(mesh: &str, report: &RecoverReport) -> Vec<String> {
+    report
+        .parts
+        .iter()
+        .map(|p| {
+            format!(
+                "{mesh},{},{},{},{},{},{:.3},{:.3},{:.3},{:.4},{:.4},{:.2}",
+                p.part,
+                p.material,
+                p.start,
+                p.view.map_or(String::new(), |v| v.to_string()),
+                p.pixels,
+                p.start_psnr,
+                p.fit_psnr,
+                p.relit_psnr,
+                p.start_param_error,
+                p.param_error,
+                report.fit_time.as_secs_f64()
+            )
+        })
+        .collect()
+}

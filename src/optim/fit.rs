@@ -1,0 +1,360 @@
+//! The two-stage fit of section 3.5: Adam over every part's normalised graph
+//! parameters (kept in `[0, 1]`) and, in the second stage, the log RGB
+//! intensities of the scene's lights, against references through the
+//! differentiable scene renderer and the loss of [`super::loss`].
+//!
+//! One iteration: evaluate each fitted part's graph with its tape, pack the
+//! maps into textures, shade every view with Jacobians, compare with the
+//! references, run the renderer's adjoint into texel and light gradients,
+//! the graphs' adjoints into parameter gradients, and step. Each part is
+//! fitted in the one view `views.select` assigned it (appendix A.1): in a
+//! view, only the parts assigned to it are shaded; every other pixel is the
+//! reference's own, so it neither adds loss nor passes gradient. Parts that no
+//! view shows keep their initial parameters.
+//!
+//! The fit returns the iterate of lowest total loss (the loss is measured
+//! before each step, so the last step is never evaluated; the best iterate
+//! is the honest result).
+
+use std::time::{Duration, Instant};
+
+use serde::{Deserialize, Serialize};
+
+use super::adam::{Adam, AdamConfig};
+use super::loss::{LossTerms, LossWeights, ViewTarget, combine, view_loss};
+use super::schedule::Schedule;
+use crate::features::{FeatureError, FeatureExtractor};
+use crate::material::graph::{Graph, MapGrads};
+use crate::render::prepare::PreparedView;
+use crate::render::scene_renderer::DisplayImage;
+use crate::render::shade::{PartMaterial, ShadeGrads, shade};
+use crate::render::texture::Texture;
+
+/// Settings of a fit.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
+pub struct FitOptions {
+    /// Side of the material maps evaluated every iteration.
+    pub map_size: usize,
+    /// Stage 1: iterations over the materials alone.
+    pub material_iters: usize,
+    /// Stage 2: iterations over materials and lights.
+    pub joint_iters: usize,
+    /// Adam step size of the normalised material parameters.
+    pub material_lr: f32,
+    /// Adam step size of the log light intensities.
+    pub light_lr: f32,
+    /// Decay of both step sizes (the materials' over the whole fit, the
+    /// lights' over stage 2).
+    pub schedule: Schedule,
+    pub adam: AdamConfig,
+    /// lambda_1..4 of eq. 2.
+    pub weights: LossWeights,
+    /// Longest side of the masked crops of L_gram.
+    pub gram_size: usize,
+}
+
+/// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
+/// working resolution fits in well under a minute on two cores, and the loss
+/// has flattened by then. A step of 0.01 in normalised units is a percent of
+/// each parameter's range; lights move ten times faster in log units (a step
+/// is 10% of intensity), since they start far from any reference's exposure.
+impl Default for FitOptions {
+    fn default() -> Self {
+        FitOptions {
+            map_size: 128,
+            material_iters: 60,
+            joint_iters: 60,
+            material_lr: 0.01,
+            light_lr: 0.1,
+            schedule: Schedule::default(),
+            adam: AdamConfig::default(),
+            weights: LossWeights::default(),
+            gram_size: super::loss::DEFAULT_GRAM_SIZE,
+        }
+    }
+}
+
+/// A part as the fit sees it.
+#[derive(Debug, Clone)]
+pub struct FitPart {
+    /// Its initial graph (and, after the fit, the fitted one).
+    pub graph: Graph,
+    /// Tiles of the material per unit of UV.
+    pub uv_scale: f32,
+    /// The index (into the fit's views) of the one view it is fitted in.
+    pub view: Option<usize>,
+}
+
+/// A view as the fit sees it: its rays and what it is compared with.
+pub struct FitView {
+    pub view: PreparedView,
+    pub target: ViewTarget,
+}
+
+/// The loss of every iteration, per term.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct LossCurve {
+    pub total: Vec<f64>,
+    pub resized: Vec<f64>,
+    pub pixel: Vec<f64>,
+    pub stat: Vec<f64>,
+    pub gram: Vec<f64>,
+}
+
+impl LossCurve {
+    fn push(&mut self, t: &LossTerms) {
+        self.total.push(t.total);
+        self.resized.push(t.resized);
+        self.pixel.push(t.pixel);
+        self.stat.push(t.stat);
+        self.gram.push(t.gram);
+    }
+}
+
+/// Where an iteration's time goes.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct FitTimings {
+    /// Graph evaluation with tapes and texture packing.
+    pub materials: Duration,
+    /// Shading with Jacobians.
+    pub shading: Duration,
+    /// Losses and their gradients (the CNN included).
+    pub losses: Duration,
+    /// The renderer's and the graphs' adjoints.
+    pub backward: Duration,
+    pub iterations: usize,
+}
+
+/// What a fit found.
+#[derive(Debug, Clone)]
+pub struct FitResult {
+    /// The fitted graphs, one per part.
+    pub graphs: Vec<Graph>,
+    /// The fitted light radiances.
+    pub radiance: Vec<[f32; 3]>,
+    pub curve: LossCurve,
+    /// The iteration whose parameters were kept, and its loss.
+    pub best_iteration: usize,
+    pub best: LossTerms,
+    pub timings: FitTimings,
+}
+
+/// Why a fit cannot run.
+#[derive(Debug, thiserror::Error)]
+pub enum FitError {
+    #[error("part {part} is assigned view {view}, but the fit has {views} views")]
+    NoSuchView {
+        part: usize,
+        view: usize,
+        views: usize,
+    },
+    #[error("{lights} light intensities given for a scene of {expected} lights")]
+    Lights { lights: usize, expected: usize },
+    #[error("feature extractor: {0}")]
+    Features(#[from] FeatureError),
+    #[error("part {part}: {reason}")]
+    Graph { part: usize, reason: String },
+}
+
+/// Runs the fit; `progress(iteration, terms)` is called every iteration.
+pub fn fit(
+    views: &[FitView],
+    parts: &[FitPart],
+    initial_radiance: &[[f32; 3]],
+    extractor: &dyn FeatureExtractor,
+    options: &FitOptions,
+    mut progress: impl FnMut(usize, &LossTerms),
+) -> Result<FitResult, FitError> {
+    for (p, part) in parts.iter().enumerate() {
+        if let Some(v) = part.view.filter(|&v| v >= views.len()) {
+            return Err(FitError::NoSuchView {
+                part: p,
+                view: v,
+                views: views.len(),
+            });
+        }
+    }
+    if let Some(v) = views
+        .first()
+        .filter(|v| v.view.lights != initial_radiance.len())
+    {
+        return Err(FitError::Lights {
+            lights: initial_radiance.len(),
+            expected: v.view.lights,
+        });
+    }
+    let fitted: Vec<usize> = (0..parts.len())
+        .filter(|&p| parts[p].view.is_some())
+        .collect();
+    let mut graphs: Vec<Graph> = parts.iter().map(|p| p.graph.clone()).collect();
+    let mut params: Vec<Vec<f32>> = graphs.iter().map(Graph::params).collect();
+    let offsets: Vec<usize> = fitted
+        .iter()
+        .scan(0, |at, &p| {
+            let o = *at;
+            *at += params[p].len();
+            Some(o)
+        })
+        .collect();
+    let total_params: usize = fitted.iter().map(|&p| params[p].len()).sum();
+    let mut flat: Vec<f32> = fitted.iter().flat_map(|&p| params[p].clone()).collect();
+    let mut log_light: Vec<f32> = initial_radiance
+        .iter()
+        .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
+        .collect();
+    let mut adam_m = Adam::new(total_params, options.adam);
+    let mut adam_l = Adam::new(log_light.len(), options.adam);
+    let active: Vec<Vec<bool>> = (0..views.len())
+        .map(|v| parts.iter().map(|p| p.view == Some(v)).collect())
+        .collect();
+    let pairs: usize = views.iter().map(|v| v.target.masks.len()).sum();
+    // Flat textures stand in for parts that are not fitted in any view.
+    let blank = Texture::from_maps(&crate::render::texture::flat_maps(1, [0.5; 3], 0.5, 0.0));
+    let iters = options.material_iters + options.joint_iters;
+    let mut curve = LossCurve::default();
+    let mut timings = FitTimings::default();
+    let mut best = (
+        usize::MAX,
+        LossTerms {
+            total: f64::INFINITY,
+            ..Default::default()
+        },
+    );
+    let mut best_params = flat.clone();
+    let mut best_light = log_light.clone();
+    for it in 0..iters.max(1) {
+        let t0 = Instant::now();
+        for (k, &p) in fitted.iter().enumerate() {
+            let len = params[p].len();
+            params[p].copy_from_slice(&flat[offsets[k]..offsets[k] + len]);
+            graphs[p]
+                .set_params(&params[p])
+                .map_err(|e| FitError::Graph {
+                    part: p,
+                    reason: e.to_string(),
+                })?;
+        }
+        let evaluated: Vec<Option<(Texture, crate::material::graph::Tape)>> = (0..parts.len())
+            .map(|p| {
+                parts[p].view.map(|_| {
+                    let (maps, tape) = graphs[p].evaluate_with_tape(options.map_size);
+                    (Texture::from_maps(&maps), tape)
+                })
+            })
+            .collect();
+        let materials: Vec<PartMaterial<'_>> = evaluated
+            .iter()
+            .zip(parts)
+            .map(|(e, part)| PartMaterial {
+                texture: e.as_ref().map_or(&blank, |(t, _)| t),
+                uv_scale: part.uv_scale,
+            })
+            .collect();
+        let radiance: Vec<[f32; 3]> = log_light
+            .chunks(3)
+            .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
+            .collect();
+        let t1 = Instant::now();
+        let shaded: Vec<_> = views
+            .iter()
+            .zip(&active)
+            .map(|(v, a)| shade(&v.view, &materials, &radiance, Some(a), true))
+            .collect();
+        let renders: Vec<DisplayImage> = views
+            .iter()
+            .zip(&shaded)
+            .map(|(v, s)| {
+                let mut img = v.target.reference.clone();
+                s.write_display(&v.view, &mut img.data);
+                img
+            })
+            .collect();
+        let t2 = Instant::now();
+        let with_gram = options.weights.gram != 0.0;
+        let losses = views
+            .iter()
+            .zip(&renders)
+            .map(|(v, r)| view_loss(r, &v.target, extractor, with_gram))
+            .collect::<Result<Vec<_>, _>>()?;
+        let (terms, d_images) = combine(&losses, pairs, &options.weights);
+        let t3 = Instant::now();
+        curve.push(&terms);
+        progress(it, &terms);
+        if terms.total < best.1.total {
+            best = (it, terms);
+            best_params.copy_from_slice(&flat);
+            best_light.copy_from_slice(&log_light);
+        }
+        if it + 1 >= iters.max(1) && iters > 0 {
+            // The last step's result would never be measured.
+            timings.materials += t1 - t0;
+            timings.shading += t2 - t1;
+            timings.losses += t3 - t2;
+            timings.iterations += 1;
+            break;
+        }
+        let mut grads = ShadeGrads {
+            textures: vec![Vec::new(); parts.len()],
+            lights: vec![[0.0; 3]; radiance.len()],
+        };
+        for ((v, s), d) in views.iter().zip(&shaded).zip(&d_images) {
+            grads.add(s.backward(&v.view, &materials, d));
+        }
+        let mut g_flat = vec![0.0f32; total_params];
+        for (k, &p) in fitted.iter().enumerate() {
+            let (texture, tape) = evaluated[p].as_ref().expect("fitted parts are evaluated");
+            let buf = std::mem::take(&mut grads.textures[p]);
+            let map_grads = if buf.is_empty() {
+                MapGrads::zeros(texture.size())
+            } else {
+                texture.grads_to_maps(buf)
+            };
+            let g = graphs[p].backward(tape, &map_grads);
+            g_flat[offsets[k]..offsets[k] + g.len()].copy_from_slice(&g);
+        }
+        let t4 = Instant::now();
+        timings.materials += t1 - t0;
+        timings.shading += t2 - t1;
+        timings.losses += t3 - t2;
+        timings.backward += t4 - t3;
+        timings.iterations += 1;
+        let lr = options.material_lr * options.schedule.factor(it, iters);
+        adam_m.step(&mut flat, &g_flat, lr, Some((0.0, 1.0)));
+        if it >= options.material_iters {
+            // d/d log I = I d/dI.
+            let g_log: Vec<f32> = grads
+                .lights
+                .iter()
+                .zip(&radiance)
+                .flat_map(|(g, r)| [0, 1, 2].map(|c| (g[c] * f64::from(r[c])) as f32))
+                .collect();
+            let lr = options.light_lr
+                * options
+                    .schedule
+                    .factor(it - options.material_iters, options.joint_iters);
+            adam_l.step(&mut log_light, &g_log, lr, Some((-20.0, 20.0)));
+        }
+    }
+    for (k, &p) in fitted.iter().enumerate() {
+        let len = params[p].len();
+        params[p].copy_from_slice(&best_params[offsets[k]..offsets[k] + len]);
+        graphs[p]
+            .set_params(&params[p])
+            .map_err(|e| FitError::Graph {
+                part: p,
+                reason: e.to_string(),
+            })?;
+    }
+    Ok(FitResult {
+        graphs,
+        radiance: best_light
+            .chunks(3)
+            .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
+            .collect(),
+        curve,
+        best_iteration: best.0,
+        best: best.1,
+        timings,
+    })
+}
