@@ -125,6 +125,9 @@ pub struct PartRecovery {
     /// Masked PSNR in the held-out views under held-out light (NaN if it is
     /// not visible there).
     pub relit_psnr: f64,
+    /// The hidden UV scale and the fitted one.
+    pub true_uv_scale: f32,
+    pub uv_scale: f32,
     /// Mean absolute normalised parameter error before and after.
     pub start_param_error: f64,
     pub param_error: f64,
@@ -476,9 +479,13 @@ pub fn recover(
         &scene.radiances(),
         extractor,
         &options.fit,
-        |it, t| progress(it, t.total),
+        |it, t| {
+            progress(it, t.total);
+            true
+        },
     )?;
     let fit_time = fit_start.elapsed();
+    let fitted_scales = result.uv_scales.clone();
     let fitted_tex: Vec<Texture> = result
         .graphs
         .iter()
@@ -495,14 +502,21 @@ pub fn recover(
             start_psnr: f64::NAN,
             fit_psnr: f64::NAN,
             relit_psnr: f64::NAN,
+            true_uv_scale: options.uv_scale,
+            uv_scale: fitted_scales[p],
             start_param_error: param_error(&starts[p], &truth[p]),
             param_error: param_error(&result.graphs[p], &truth[p]),
         })
         .collect();
     for (i, fv) in fit_views.iter().enumerate() {
         let v = views.selected[i];
-        let fitted =
-            renderer.render_textures(&fv.view, &fitted_tex, &scales, Some(&result.radiance), &bg);
+        let fitted = renderer.render_textures(
+            &fv.view,
+            &fitted_tex,
+            &fitted_scales,
+            Some(&result.radiance),
+            &bg,
+        );
         let initial =
             renderer.render_textures(&fv.view, &start_tex, &scales, Some(&scene.radiances()), &bg);
         for mask in &masks_of_view[i] {
@@ -523,7 +537,8 @@ pub fn recover(
     for &v in &views.held_out {
         let prepared = relit_renderer.prepare(&views.candidates[v].camera);
         let truth_img = relit_renderer.render_textures(&prepared, &true_tex, &scales, None, &bg);
-        let fitted_img = relit_renderer.render_textures(&prepared, &fitted_tex, &scales, None, &bg);
+        let fitted_img =
+            relit_renderer.render_textures(&prepared, &fitted_tex, &fitted_scales, None, &bg);
         for mask in part_masks(&prepared, parts).into_iter().flatten() {
             let psnr = masked_psnr(&fitted_img, &truth_img, &mask);
             let mse = 10f64.powf(-psnr / 10.0);
@@ -570,17 +585,26 @@ pub fn print_table(name: &str, report: &RecoverReport, out: &mut dyn Write) -> s
     )?;
     writeln!(
         out,
-        "  {:<18} {:<24} {:>4} {:>6} {:>10} {:>9} {:>11} {:>9}",
-        "part", "material", "view", "pixels", "start_psnr", "fit_psnr", "relit_psnr", "param_err"
+        "  {:<18} {:<24} {:>4} {:>6} {:>5} {:>10} {:>9} {:>11} {:>9}",
+        "part",
+        "material",
+        "view",
+        "pixels",
+        "uv",
+        "start_psnr",
+        "fit_psnr",
+        "relit_psnr",
+        "param_err"
     )?;
     for p in &report.parts {
         writeln!(
             out,
-            "  {:<18} {:<24} {:>4} {:>6} {:>10.2} {:>9.2} {:>11.2} {:>9.3}",
+            "  {:<18} {:<24} {:>4} {:>6} {:>5.2} {:>10.2} {:>9.2} {:>11.2} {:>9.3}",
             p.part,
             p.material,
             p.view.map_or("-".into(), |v| v.to_string()),
             p.pixels,
+            p.uv_scale,
             p.start_psnr,
             p.fit_psnr,
             p.relit_psnr,
@@ -591,7 +615,7 @@ pub fn print_table(name: &str, report: &RecoverReport, out: &mut dyn Write) -> s
 }
 
 /// The CSV header of [`csv_rows`].
-pub const CSV_HEADER: &str = "mesh,part,material,start,view,pixels,start_psnr,fit_psnr,relit_psnr,start_param_error,param_error,fit_seconds";
+pub const CSV_HEADER: &str = "mesh,part,material,start,view,pixels,true_uv_scale,uv_scale,start_psnr,fit_psnr,relit_psnr,start_param_error,param_error,fit_seconds";
 
 /// One CSV row per part.
 pub fn csv_rows(mesh: &str, report: &RecoverReport) -> Vec<String> {
@@ -600,12 +624,14 @@ pub fn csv_rows(mesh: &str, report: &RecoverReport) -> Vec<String> {
         .iter()
         .map(|p| {
             format!(
-                "{mesh},{},{},{},{},{},{:.3},{:.3},{:.3},{:.4},{:.4},{:.2}",
+                "{mesh},{},{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.4},{:.4},{:.2}",
                 p.part,
                 p.material,
                 p.start,
                 p.view.map_or(String::new(), |v| v.to_string()),
                 p.pixels,
+                p.true_uv_scale,
+                p.uv_scale,
                 p.start_psnr,
                 p.fit_psnr,
                 p.relit_psnr,

@@ -21,7 +21,7 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamConfig};
-use super::loss::{LossTerms, LossWeights, ViewTarget, combine, view_loss};
+use super::loss::{LossTerms, LossWeights, ViewTarget, combine, part_scores, view_loss};
 use super::schedule::Schedule;
 use crate::features::{FeatureError, FeatureExtractor};
 use crate::material::graph::{Graph, MapGrads};
@@ -52,6 +52,9 @@ pub struct FitOptions {
     pub weights: LossWeights,
     /// Longest side of the masked crops of L_gram.
     pub gram_size: usize,
+    /// Multipliers of each part's initial UV scale tried before the fit
+    /// (see [`search_uv_scales`]); empty to keep the initial scales.
+    pub uv_scale_factors: Vec<f32>,
 }
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
@@ -71,9 +74,26 @@ impl Default for FitOptions {
             adam: AdamConfig::default(),
             weights: LossWeights::default(),
             gram_size: super::loss::DEFAULT_GRAM_SIZE,
+            uv_scale_factors: DEFAULT_UV_SCALE_FACTORS.to_vec(),
         }
     }
 }
+
+/// Half-octave steps over four octaves around the initial scale: the
+/// matching stage's scale is a coarse estimate (three scales an octave
+/// apart, read through a footprint), and a periodic texture's scale has no
+/// wide basin for gradients to find, so the fit first picks the best of these.
+pub const DEFAULT_UV_SCALE_FACTORS: [f32; 9] = [
+    0.25,
+    std::f32::consts::FRAC_1_SQRT_2 * 0.5,
+    0.5,
+    std::f32::consts::FRAC_1_SQRT_2,
+    1.0,
+    std::f32::consts::SQRT_2,
+    2.0,
+    std::f32::consts::SQRT_2 * 2.0,
+    4.0,
+];
 
 /// A part as the fit sees it.
 #[derive(Debug, Clone)]
@@ -133,6 +153,8 @@ pub struct FitResult {
     pub graphs: Vec<Graph>,
     /// The fitted light radiances.
     pub radiance: Vec<[f32; 3]>,
+    /// The UV scale of each part (after [`search_uv_scales`]).
+    pub uv_scales: Vec<f32>,
     pub curve: LossCurve,
     /// The iteration whose parameters were kept, and its loss.
     pub best_iteration: usize,
@@ -157,14 +179,60 @@ pub enum FitError {
     Graph { part: usize, reason: String },
 }
 
-/// Runs the fit; `progress(iteration, terms)` is called every iteration.
+/// The UV scale of every part after trying `parts[p].uv_scale * f` for each
+/// factor `f` with the initial graphs and lights: per part, the scale whose
+/// render has the lowest [`part_scores`] in the part's view (parts no view
+/// shows keep theirs).
+pub fn search_uv_scales(
+    views: &[FitView],
+    parts: &[FitPart],
+    radiance: &[[f32; 3]],
+    extractor: &dyn FeatureExtractor,
+    options: &FitOptions,
+) -> Result<Vec<f32>, FitError> {
+    let mut best: Vec<(f32, f64)> = parts.iter().map(|p| (p.uv_scale, f64::INFINITY)).collect();
+    if options.uv_scale_factors.is_empty() {
+        return Ok(best.iter().map(|b| b.0).collect());
+    }
+    let textures: Vec<Texture> = parts
+        .iter()
+        .map(|p| Texture::from_maps(&p.graph.evaluate(options.map_size)))
+        .collect();
+    let active: Vec<Vec<bool>> = (0..views.len())
+        .map(|v| parts.iter().map(|p| p.view == Some(v)).collect())
+        .collect();
+    for &f in &options.uv_scale_factors {
+        let materials: Vec<PartMaterial<'_>> = textures
+            .iter()
+            .zip(parts)
+            .map(|(texture, p)| PartMaterial {
+                texture,
+                uv_scale: p.uv_scale * f,
+            })
+            .collect();
+        for (v, a) in views.iter().zip(&active) {
+            let shaded = shade(&v.view, &materials, radiance, Some(a), false);
+            let mut img = v.target.reference.clone();
+            shaded.write_display(&v.view, &mut img.data);
+            for (part, score) in part_scores(&img, &v.target, extractor, &options.weights)? {
+                if score < best[part].1 {
+                    best[part] = (parts[part].uv_scale * f, score);
+                }
+            }
+        }
+    }
+    Ok(best.iter().map(|b| b.0).collect())
+}
+
+/// Runs the fit; `progress(iteration, terms)` is called every iteration and
+/// stops the fit early (keeping the best iterate so far) by returning `false`.
 pub fn fit(
     views: &[FitView],
     parts: &[FitPart],
     initial_radiance: &[[f32; 3]],
     extractor: &dyn FeatureExtractor,
     options: &FitOptions,
-    mut progress: impl FnMut(usize, &LossTerms),
+    mut progress: impl FnMut(usize, &LossTerms) -> bool,
 ) -> Result<FitResult, FitError> {
     for (p, part) in parts.iter().enumerate() {
         if let Some(v) = part.view.filter(|&v| v >= views.len()) {
@@ -184,6 +252,7 @@ pub fn fit(
             expected: v.view.lights,
         });
     }
+    let uv_scales = search_uv_scales(views, parts, initial_radiance, extractor, options)?;
     let fitted: Vec<usize> = (0..parts.len())
         .filter(|&p| parts[p].view.is_some())
         .collect();
@@ -245,10 +314,10 @@ pub fn fit(
             .collect();
         let materials: Vec<PartMaterial<'_>> = evaluated
             .iter()
-            .zip(parts)
-            .map(|(e, part)| PartMaterial {
+            .zip(&uv_scales)
+            .map(|(e, &uv_scale)| PartMaterial {
                 texture: e.as_ref().map_or(&blank, |(t, _)| t),
-                uv_scale: part.uv_scale,
+                uv_scale,
             })
             .collect();
         let radiance: Vec<[f32; 3]> = log_light
@@ -280,13 +349,13 @@ pub fn fit(
         let (terms, d_images) = combine(&losses, pairs, &options.weights);
         let t3 = Instant::now();
         curve.push(&terms);
-        progress(it, &terms);
+        let go_on = progress(it, &terms);
         if terms.total < best.1.total {
             best = (it, terms);
             best_params.copy_from_slice(&flat);
             best_light.copy_from_slice(&log_light);
         }
-        if it + 1 >= iters.max(1) && iters > 0 {
+        if !go_on || (it + 1 >= iters.max(1) && iters > 0) {
             // The last step's result would never be measured.
             timings.materials += t1 - t0;
             timings.shading += t2 - t1;
@@ -352,6 +421,7 @@ pub fn fit(
             .chunks(3)
             .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
             .collect(),
+        uv_scales,
         curve,
         best_iteration: best.0,
         best: best.1,

@@ -380,6 +380,44 @@ pub fn view_loss(
     Ok(out)
 }
 
+/// Per mask of `target`, `(part, lambda_2 L_pixel + lambda_3 L_stat +
+/// lambda_4 L_gram)` of that part alone, without gradients: the score
+/// that compares alternatives for one part (e.g. its UV scale).
+pub fn part_scores(
+    render: &DisplayImage,
+    target: &ViewTarget,
+    extractor: &dyn FeatureExtractor,
+    w: &LossWeights,
+) -> Result<Vec<(usize, f64)>, FeatureError> {
+    let mut scratch = vec![0.0f32; render.data.len()];
+    let mut out = Vec::with_capacity(target.masks.len());
+    for (mask, ref_grams) in target.masks.iter().zip(&target.grams) {
+        let pixel = masked_l1(render, &target.reference, mask, &mut scratch);
+        let stat = stat_l1(render, &target.reference, mask, &mut scratch);
+        let mut gram_l1 = 0.0;
+        if w.gram != 0.0 {
+            let crop = masked_crop(render, mask, target.gram_size);
+            let maps = extractor.features(&crop.image)?;
+            let layers = maps.len().max(1) as f64;
+            for (map, gb) in maps.iter().zip(ref_grams) {
+                let ga = gram(map);
+                let n = ga.len().max(1) as f64;
+                gram_l1 += ga
+                    .iter()
+                    .zip(gb)
+                    .map(|(a, b)| f64::from((a - b).abs()))
+                    .sum::<f64>()
+                    / (n * layers);
+            }
+        }
+        out.push((
+            mask.part,
+            f64::from(w.pixel) * pixel + f64::from(w.stat) * stat + f64::from(w.gram) * gram_l1,
+        ));
+    }
+    Ok(out)
+}
+
 /// Sums the view losses into eq. 2 and the total gradient of every view.
 pub fn combine(views: &[ViewLoss], pairs: usize, w: &LossWeights) -> (LossTerms, Vec<Vec<f32>>) {
     let m = pairs.max(1) as f64;

@@ -7,3 +7,4 @@ pub mod adam;
 pub mod fit;
 pub mod loss;
 pub mod schedule;
+pub mod uv_scale;

@@ -10,6 +10,7 @@ pub mod library_exemplars;
 pub mod masks_align;
 pub mod masks_segment;
 pub mod materials_match;
+pub mod materials_optimize;
 pub mod mesh_load;
 pub mod references_generate;
 pub mod views_select;
@@ -30,6 +31,7 @@ pub fn registry() -> &'static Registry {
             Box::new(Kind::<masks_align::MasksAlign>::new()),
             Box::new(Kind::<agent_classify::AgentClassify>::new()),
             Box::new(Kind::<materials_match::MaterialsMatch>::new()),
+            Box::new(Kind::<materials_optimize::MaterialsOptimize>::new()),
             Box::new(Kind::<references_generate::ReferencesGenerate>::new()),
             Box::new(Kind::<masks_segment::MasksSegment>::new()),
         ])
