@@ -52,7 +52,7 @@ impl StageKind for ReferencesGenerate {
     type Params = ReferencesParams;
 
     const KIND: &'static str = "references.generate";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Generates one reference image per selected view with a diffusion service: the front view from the item's prompt and its normal map, the other views also conditioned on the front reference. The `synthetic` service renders the mesh with hidden library materials instead and writes the ground truth to `truth`.";
     const SERVICE: Option<&'static str> = Some("diffusion");
 
@@ -94,10 +94,6 @@ impl StageKind for ReferencesGenerate {
 
     fn item_fields(params: &ReferencesParams) -> Vec<String> {
         vec![params.prompt_field.clone(), "part_categories".into()]
-    }
-
-    fn publish(_params: &ReferencesParams) -> Vec<String> {
-        vec!["references".into()]
     }
 
     fn run(params: &ReferencesParams, ctx: &mut StageContext<'_>) -> Result<(), StageError> {
@@ -150,6 +146,7 @@ impl StageKind for ReferencesGenerate {
                         "info": output.info,
                     }));
                     front.get_or_insert(output.image);
+                    ctx.usage.calls += 1;
                 }
                 write_json(
                     &out_dir.join(INDEX),
