@@ -73,7 +73,7 @@ pub struct Provenance {
     pub inputs: BTreeMap<String, Vec<InputDigest>>,
     /// The fit: parts, lights, final losses, and the optimiser's own provenance.
     pub fit: serde_json::Value,
-    /// What was exported: resolution, files, timings.
+    /// What was exported: resolution, formats, files.
     pub export: serde_json::Value,
 }
 
@@ -141,11 +141,8 @@ impl Provenance {
             export: serde_json::json!({
                 "size": report.size,
                 "formats": report.formats,
+                // No timings: the file is a cached output, the same on every run.
                 "files": report.files,
-                "timings_s": {
-                    "evaluate_graphs": report.evaluate_s,
-                    "total": report.total_s,
-                },
             }),
         }
     }

@@ -464,7 +464,10 @@ impl Graph {
             });
         }
         for (p, &t) in self.params.iter().zip(values) {
-            let v = p.min + (p.max - p.min) * t.clamp(0.0, 1.0);
+            // Clamped again: the interpolation can round just past `max`.
+            let v = (p.min + (p.max - p.min) * t.clamp(0.0, 1.0))
+                .max(p.min)
+                .min(p.max);
             self.nodes[p.node].values[p.param].set_flat(p.comp, v);
         }
         Ok(())
@@ -814,7 +817,9 @@ fn parse_params(spec: &'static OpSpec, table: &toml::Table) -> Result<Vec<ParamV
         values[i] = match &spec.params[i].kind {
             ParamKind::Float { min, max, .. } => {
                 let x = number(v).ok_or_else(|| ty("a number"))?;
-                range(x, *min as f64, *max as f64)?;
+                // In f32, the params' type: a bound written as its shortest
+                // decimal (`0.2`) reads back as an f64 just outside the f32.
+                range(f64::from(x as f32), *min as f64, *max as f64)?;
                 ParamValue::Float(x as f32)
             }
             ParamKind::Int { min, max, .. } => {

@@ -46,6 +46,11 @@ const F0_DIELECTRIC: f32 = 0.04;
 const EPS: f32 = 1e-4;
 const PI: f32 = std::f32::consts::PI;
 
+/// Pixel bands of the adjoint, each with its own gradient buffers, summed
+/// in band order: enough to keep a few cores busy, few enough that zeroing
+/// the buffers stays cheap.
+const ADJOINT_BANDS: usize = 8;
+
 /// A part's material as the renderer sees it.
 #[derive(Debug, Clone, Copy)]
 pub struct PartMaterial<'a> {
@@ -450,7 +455,9 @@ impl Shaded {
         }
         let lights = self.lights;
         let n = self.records.len();
-        let bands = rayon::current_num_threads().clamp(1, n.max(1));
+        // A fixed band count, not the thread count: the float sums then run
+        // in the same order on every machine, so gradients are reproducible.
+        let bands = ADJOINT_BANDS.clamp(1, n.max(1));
         let per = n.div_ceil(bands).max(1);
         let band_grads: Vec<(Vec<Vec<f32>>, Vec<f64>)> = (0..bands)
             .into_par_iter()

@@ -30,7 +30,8 @@
 //!   `{"parts": [{"name", "material", "category", "graph", "uv_scale",
 //!   "fit_psnr", "view"}], "lights": [{"name", "rgb", "centre", "edge_u",
 //!   "edge_v"}], "loss_curve": {"total", "resized", "pixel", "stat", "gram"},
-//!   "best_iteration", "resolution", "map_size", "seconds"}`. `graph` is the
+//!   "best_iteration", "resolution", "map_size"}` (no timings: the output
+//!   is the same on every run). `graph` is the
 //!   part's file under `graphs/`; `uv_scale` is tiles of the material per UV
 //!   unit (the unit tile is sampled at image column `u k N` and row
 //!   `(1 - v k) N`, v up: glTF UVs `(u k, 1 - v k)`); `fit_psnr` is the masked
@@ -555,7 +556,6 @@ impl StageKind for MaterialsOptimize {
             "best_iteration": result.best_iteration,
             "resolution": params.resolution,
             "map_size": params.map_size,
-            "seconds": seconds,
         });
         let text =
             serde_json::to_vec_pretty(&doc).map_err(|e| StageError::internal(e.to_string()))?;
@@ -573,5 +573,38 @@ impl StageKind for MaterialsOptimize {
             .collect();
         ctx.note("fit_psnr", serde_json::to_value(psnr).unwrap_or_default());
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::material::graph::Graph;
+
+    #[test]
+    fn part_file_names_are_clean_and_unique() {
+        let names = ["seat", "back rest", "back/rest", "", "Légs"].map(String::from);
+        assert_eq!(
+            part_file_names(&names),
+            ["seat", "back_rest-1", "back_rest-2", "part", "L_gs"]
+        );
+    }
+
+    /// The fit leaves parameters at their bounds; the graphs it writes must
+    /// read back (a bound like 0.2 once failed the f64 range check).
+    #[test]
+    fn graphs_with_every_param_at_a_bound_read_back() {
+        let library = Library::embedded().unwrap();
+        for entry in library.materials() {
+            for t in [0.0f32, 1.0] {
+                let mut graph = entry.graph.clone();
+                let n = graph.params().len();
+                graph.set_params(&vec![t; n]).unwrap();
+                let text = graph.to_toml();
+                let back = Graph::from_toml_str(&text, "fitted")
+                    .unwrap_or_else(|e| panic!("`{}` at {t}: {e}", entry.graph.meta.name));
+                assert_eq!(back.params(), graph.params(), "`{}`", entry.graph.meta.name);
+            }
+        }
     }
 }

@@ -11,6 +11,7 @@ mod fake_a1111;
 mod fuzz;
 mod harness;
 mod kill;
+mod optimize;
 mod report;
 mod runner;
 mod security;

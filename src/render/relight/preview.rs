@@ -97,7 +97,6 @@ pub fn write_preview(
                 "point_lights": setup.lighting.points.iter().map(|p| json!({
                     "position": p.position.to_array(), "intensity": p.intensity.to_array(),
                 })).collect::<Vec<_>>(),
-                "seconds": seconds,
             }));
             written.push(PreviewImage {
                 setup: setup.name.clone(),
