@@ -171,7 +171,7 @@ pub enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
-    /// Evaluations of the method: `eval run WF` scores a finished run.
+    /// Evaluations that need no AI service.
     Eval {
         #[command(subcommand)]
         command: EvalCommand,
@@ -229,22 +229,30 @@ pub enum MaterialsCommand {
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
-    /// Score the latest run of a workflow with synthetic references against
-    /// their hidden ground truth, per item and part: agent category (top-1,
-    /// top-3), matched material, fit PSNR, relit PSNR in held-out views under
-    /// held-out light; prints a table and writes a CSV.
-    Run {
-        #[command(flatten)]
-        workflow: WorkflowArgs,
-        /// Where to write the CSV (default `<out>/eval.csv`).
+    /// Render known library materials (perturbed) on a mesh with the fit's
+    /// renderer, fit them back from the library's, and report masked PSNR in
+    /// the fitted views and in held-out views under held-out light.
+    Recover {
+        /// The mesh (OBJ or glTF); repeat for several.
+        #[arg(long, required = true)]
+        mesh: Vec<PathBuf>,
+        /// Hidden materials: `part=material,...` (others picked by part name).
+        #[arg(long, value_delimiter = ',', value_name = "PART=MATERIAL,..")]
+        parts_materials: Vec<String>,
+        /// Write one row per part: `mesh,part,material,...,fit_psnr,relit_psnr,...`.
         #[arg(long, value_name = "FILE")]
         csv: Option<PathBuf>,
-        /// Side of the relit images in pixels.
-        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().resolution)]
-        resolution: u32,
-        /// Rays per pixel of the relit images.
-        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().samples)]
-        samples: u32,
+        /// Write reference, start, fitted and relit images per mesh here.
+        #[arg(long, value_name = "DIR")]
+        out: Option<PathBuf>,
+        /// Largest move of each hidden normalised parameter.
+        #[arg(long, default_value_t = 0.1)]
+        perturb: f32,
+        /// Start from another material of the same category.
+        #[arg(long)]
+        start_from_other: bool,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
     },
 }
 
@@ -391,15 +399,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         }
         Command::Materials { command } => cmd_materials(&cli.materials, command),
         Command::Bench { command } => cmd_bench(&cli.materials, command),
-        Command::Eval {
-            command:
-                EvalCommand::Run {
-                    workflow,
-                    csv,
-                    resolution,
-                    samples,
-                },
-        } => cmd_eval_run(&workflow, csv.as_deref(), resolution, samples),
+        Command::Eval { command } => cmd_eval(&cli.materials, command),
     };
     Ok(code)
 }
@@ -989,49 +989,52 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
     }
 }
 
-fn cmd_eval_run(
-    args: &WorkflowArgs,
-    csv: Option<&std::path::Path>,
-    resolution: u32,
-    samples: u32,
-) -> i32 {
-    use crate::eval::table;
-    let workflow = match load(args) {
-        Ok(wf) => wf,
+fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
+    let library = match library(dirs) {
+        Ok(library) => library,
         Err(code) => return code,
     };
-    if !(1..=4096).contains(&resolution) || !(1..=1024).contains(&samples) {
-        eprintln!("error: `--resolution` must be in [1, 4096] and `--samples` in [1, 1024]");
-        return EXIT_INVALID;
-    }
-    let options = table::RelitOptions {
-        resolution,
-        samples,
-        ..Default::default()
-    };
-    let result = match table::evaluate(&workflow, &options) {
-        Ok(result) => result,
-        Err(err) => {
-            eprintln!("error: {err}");
-            return match err {
-                table::EvalError::Session(_) => EXIT_INVALID,
-                _ => 1,
+    match command {
+        EvalCommand::Recover {
+            mesh,
+            parts_materials,
+            csv,
+            out,
+            perturb,
+            start_from_other,
+            seed,
+        } => {
+            let mut assignments = Vec::new();
+            for pair in &parts_materials {
+                let Some((part, material)) = pair.split_once('=') else {
+                    eprintln!("error: `{pair}`: expected PART=MATERIAL");
+                    return EXIT_INVALID;
+                };
+                assignments.push((part.trim().to_string(), material.trim().to_string()));
+            }
+            let args = crate::eval::command::RecoverArgs {
+                meshes: mesh,
+                options: crate::eval::recover::RecoverOptions {
+                    assignments,
+                    perturb,
+                    start_from_other,
+                    seed,
+                    ..Default::default()
+                },
+                csv,
+                out,
             };
-        }
-    };
-    let _ = table::print_table(&result, &mut std::io::stdout().lock());
-    let path = csv.map_or_else(
-        || workflow.out_dir.join("eval.csv"),
-        std::path::Path::to_path_buf,
-    );
-    match table::write_csv(&result, &path) {
-        Ok(()) => {
-            println!("{}", path.display());
-            0
-        }
-        Err(err) => {
-            eprintln!("error: {err}");
-            1
+            match crate::eval::command::recover_command(
+                &args,
+                &library,
+                &mut std::io::stdout().lock(),
+            ) {
+                Ok(()) => 0,
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
         }
     }
 }

@@ -1,4 +1,9 @@
-//! Evaluations of finished runs: [`table`] scores a run with synthetic
-//! references against their hidden ground truth (`texpro-flow eval run`).
+//! Evaluations: [`recover`] renders known materials with the fit's own
+//! renderer and measures how well the fit finds them again (`texpro-flow eval
+//! recover`, run by [`command`]); [`table`] scores a finished run with
+//! synthetic references against their hidden ground truth (`texpro-flow eval
+//! run`).
 
+pub mod command;
+pub mod recover;
 pub mod table;
