@@ -187,13 +187,32 @@ fn a_command_workflow_killed_at_random_moments_ends_complete_and_identical() {
     assert_eq!(after_gc.counts().0, 0, "gc removed something the run needs");
 }
 
+/// What the demo is reduced to by default, as `(stage, param=value)`: 128-pixel
+/// views, 64-pixel exemplars, a match comparing the agent's first two
+/// categories with two rectangles per scale (at its defaults the match alone
+/// took 16 of the 18 seconds of one item), a short fit at a low resolution,
+/// and small export and relight images. A setting is passed only when the
+/// demo has its stage, so the list can name stages still being added.
+const DEMO_REDUCTIONS: &[(&str, &str)] = &[
+    ("views", "resolution=128"),
+    ("exemplars", "size=64"),
+    ("match", "max_categories=2"),
+    ("match", "rectangles=2"),
+    ("optimize", "resolution=64"),
+    ("optimize", "map_size=32"),
+    ("optimize", "material_iters=4"),
+    ("optimize", "joint_iters=2"),
+    ("export", "size=32"),
+    ("relight", "resolution=48"),
+    ("relight", "size=32"),
+    ("relight", "samples=1"),
+];
+
 /// The run arguments of the demo workflow with its cache and out folder in
-/// `project`, reduced so that a run takes seconds in a debug build instead
-/// of many minutes: 128-pixel views, 64-pixel exemplars, and a match that
-/// compares the agent's first two categories with two rectangles per scale
-/// (the match at its defaults was 16 of the 18 seconds of one item). Every
-/// stage still runs on real data. By default (CI) one item, the chair;
-/// under `TEXPRO_FULL_STRESS=1` all four built-in items.
+/// `project`, reduced by [`DEMO_REDUCTIONS`] so that a run takes seconds in
+/// a debug build instead of many minutes. Every stage still runs on real
+/// data. By default (CI) one item, the chair; under `TEXPRO_FULL_STRESS=1`
+/// all four built-in items.
 pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
     let mut args = vec![
         "run".to_string(),
@@ -203,19 +222,17 @@ pub fn demo_args(demo: &Path, project: &Project) -> Vec<String> {
         "--set".into(),
         format!("workflow.out={}", project.path("out").display()),
     ];
-    args.extend(
-        [
-            "--set",
-            "stage.views.params.resolution=128",
-            "--set",
-            "stage.exemplars.params.size=64",
-            "--set",
-            "stage.match.params.max_categories=2",
-            "--set",
-            "stage.match.params.rectangles=2",
-        ]
-        .map(String::from),
-    );
+    let workflow =
+        texpro_flow::workflow::Workflow::load(demo, &texpro_flow::workflow::Overrides::default())
+            .unwrap_or_else(|err| panic!("the demo workflow does not load: {err}"));
+    for (stage, setting) in DEMO_REDUCTIONS {
+        if workflow.stages.iter().any(|s| s.name == *stage) {
+            args.extend([
+                "--set".to_string(),
+                format!("stage.{stage}.params.{setting}"),
+            ]);
+        }
+    }
     if !crate::harness::full_stress() {
         args.extend(["--limit", "1"].map(String::from));
     }
