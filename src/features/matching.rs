@@ -20,7 +20,7 @@
 //! tileable unit square), while one that fits is placed inside it. Crops are resampled so that their
 //! longer side is at most [`DEFAULT_WORK_SIZE`] pixels, which bounds the cost.
 
-use super::{FeatureError, FeatureExtractor, normalised_distance};
+use super::{FeatureError, FeatureExtractor};
 use crate::imaging::{Mask, Planar, Rect, bounding_box};
 use crate::util::{Rng, derive_seed};
 use image::RgbImage;
@@ -40,6 +40,23 @@ pub const DEFAULT_RECTANGLES: usize = 4;
 /// The longest side, in pixels, to which crops are resampled for matching.
 pub const DEFAULT_WORK_SIZE: usize = 128;
 
+/// How far, as a linear factor either way, a rectangle's exposure may be moved
+/// to the crop's (see [`MatchParams::exposure_range`]): two photographic stops.
+/// The exemplars are lit by DiffMat's point light, hot in the middle and three
+/// times dimmer in the corners, while a generated reference is exposed however
+/// its lighting came out; a white plastic seat in a reference reads about half
+/// as bright (linear) as its exemplar, a black one brighter. Two stops cover
+/// those differences and still keep a white material from passing for a black one.
+pub const DEFAULT_EXPOSURE_RANGE: f64 = 4.0;
+
+/// The display gamma of the exemplars (that of the exemplar renderer), used to
+/// move exposure in linear light.
+const GAMMA: f32 = 2.2;
+
+/// Bounds of the white-balance gains read from the backdrop: a backdrop further
+/// from grey than this is taken as coloured on purpose, not as a colour cast.
+const WHITE_BALANCE_LIMITS: (f32, f32) = (0.8, 1.25);
+
 /// The shortest side given to the feature extractor (it pools three or four times).
 const MIN_SIDE: usize = 16;
 
@@ -55,6 +72,12 @@ pub struct MatchParams {
     pub rectangles: usize,
     /// Crops larger than this (longer side, pixels) are shrunk to it.
     pub work_size: usize,
+    /// Each rectangle's linear exposure is scaled to the crop's mean luminance
+    /// under the mask, by at most this factor either way (1: no compensation).
+    pub exposure_range: f64,
+    /// Neutralise the reference's colour cast, measured on its backdrop (the
+    /// image border), before matching.
+    pub white_balance: bool,
 }
 
 impl Default for MatchParams {
@@ -64,6 +87,8 @@ impl Default for MatchParams {
             scales: DEFAULT_SCALES.to_vec(),
             rectangles: DEFAULT_RECTANGLES,
             work_size: DEFAULT_WORK_SIZE,
+            exposure_range: DEFAULT_EXPOSURE_RANGE,
+            white_balance: true,
         }
     }
 }
@@ -158,6 +183,10 @@ pub struct Query {
     pub bbox: Rect,
     /// M'_ij resampled to the working size, as weights in `[0, 1]`.
     pub mask: Planar,
+    /// The mask resampled to each feature layer's size: the loss weights.
+    pub layer_masks: Vec<Planar>,
+    /// Mean linear luminance of C_ij under M'_ij.
+    pub luminance: f64,
     /// Features of M'_ij * C_ij.
     pub features: Vec<Planar>,
 }
@@ -213,6 +242,11 @@ impl MatchParams {
         if !(self.alpha.is_finite() && self.alpha > 0.0) {
             return Err(MatchError::Params("`alpha` must be positive".into()));
         }
+        if !(self.exposure_range.is_finite() && self.exposure_range >= 1.0) {
+            return Err(MatchError::Params(
+                "`exposure_range` must be at least 1".into(),
+            ));
+        }
         Ok(())
     }
 }
@@ -251,20 +285,139 @@ pub fn prepare_query(
     }
     let bbox = bounding_box(mask).ok_or(MatchError::EmptyMask)?;
     let (ww, wh) = work_dims(bbox, params.work_size);
-    let crop = Planar::from_rgb(reference)
-        .crop(bbox)
-        .map_err(|_| MatchError::EmptyMask)?;
+    let mut full = Planar::from_rgb(reference);
+    if params.white_balance {
+        let gains = backdrop_gains(&full);
+        for (plane, g) in full.data.chunks_mut(full.width * full.height).zip(gains) {
+            plane
+                .iter_mut()
+                .for_each(|v| *v = (to_linear(*v) * g).min(1.0).powf(1.0 / GAMMA));
+        }
+    }
+    let crop = full.crop(bbox).map_err(|_| MatchError::EmptyMask)?;
     let crop_mask = Planar::from_mask(mask)
         .crop(bbox)
         .map_err(|_| MatchError::EmptyMask)?;
-    let resize = |p: Planar| p.resize(ww, wh).map_err(|_| MatchError::EmptyMask);
-    let (crop, crop_mask) = (resize(crop)?, resize(crop_mask)?);
+    let resize = |p: &Planar, w, h| p.resize(w, h).map_err(|_| MatchError::EmptyMask);
+    let (crop, crop_mask) = (resize(&crop, ww, wh)?, resize(&crop_mask, ww, wh)?);
     let masked = crop.masked(&crop_mask).map_err(|_| MatchError::EmptyMask)?;
+    let features = extractor.features(&masked)?;
+    let layer_masks = features
+        .iter()
+        .map(|f| resize(&crop_mask, f.width, f.height))
+        .collect::<Result<_, _>>()?;
     Ok(Query {
         bbox,
-        features: extractor.features(&masked)?,
+        luminance: masked_luminance(&crop, &crop_mask),
+        features,
+        layer_masks,
         mask: crop_mask,
     })
+}
+
+/// sRGB-ish `[0, 1]` to linear light.
+fn to_linear(v: f32) -> f32 {
+    v.max(0.0).powf(GAMMA)
+}
+
+/// Mean linear (Rec. 709) luminance of an RGB image under a weight mask.
+fn masked_luminance(image: &Planar, mask: &Planar) -> f64 {
+    let n = image.width * image.height;
+    let (mut sum, mut weight) = (0.0f64, 0.0f64);
+    for (i, &m) in mask.data[..n].iter().enumerate() {
+        if m <= 0.0 {
+            continue;
+        }
+        let l = 0.2126 * to_linear(image.data[i])
+            + 0.7152 * to_linear(image.data[n + i])
+            + 0.0722 * to_linear(image.data[2 * n + i]);
+        sum += f64::from(m * l);
+        weight += f64::from(m);
+    }
+    if weight > 0.0 { sum / weight } else { 0.0 }
+}
+
+/// Per-channel linear gains that make the reference's backdrop grey. The
+/// prompt asks for a plain light grey backdrop and the object sits in the
+/// middle, so the median colour of the image border is the backdrop's, and how
+/// far it is from grey is the image's colour cast (exposure is left alone: the
+/// backdrop is not lit like the object).
+fn backdrop_gains(image: &Planar) -> [f32; 3] {
+    let (w, h) = (image.width, image.height);
+    let border: Vec<usize> = (0..w)
+        .flat_map(|x| [x, (h - 1) * w + x])
+        .chain((1..h.saturating_sub(1)).flat_map(|y| [y * w, y * w + w - 1]))
+        .collect();
+    let median = |c: usize| {
+        let mut v: Vec<f32> = border
+            .iter()
+            .map(|&i| to_linear(image.data[c * w * h + i]))
+            .collect();
+        let mid = v.len() / 2;
+        *v.select_nth_unstable_by(mid, f32::total_cmp).1
+    };
+    let colour = [median(0), median(1), median(2)];
+    let grey = 0.2126 * colour[0] + 0.7152 * colour[1] + 0.0722 * colour[2];
+    if grey <= 0.0 {
+        return [1.0; 3];
+    }
+    colour.map(|c| (grey / c.max(1e-6)).clamp(WHITE_BALANCE_LIMITS.0, WHITE_BALANCE_LIMITS.1))
+}
+
+/// Moves `rect`'s exposure (in linear light) so that its mean luminance under
+/// `mask` is `target`, by at most `range` either way.
+fn expose_like(rect: &mut Planar, mask: &Planar, target: f64, range: f64) {
+    let current = masked_luminance(rect, mask);
+    if range <= 1.0 || current <= 0.0 || target <= 0.0 {
+        return;
+    }
+    let gain = (target / current).clamp(1.0 / range, range) as f32;
+    rect.data
+        .iter_mut()
+        .for_each(|v| *v = (to_linear(*v) * gain).min(1.0).powf(1.0 / GAMMA));
+}
+
+/// Eq. 1's distance restricted to the part: the squared difference of the
+/// channel-normalised feature vectors (see [`super::normalised_distance`]), averaged
+/// over each layer's pixels weighted by the part's mask there, summed over
+/// layers. Pixels off the part are black on both sides and would only dilute
+/// the loss by the box's emptiness, which differs from part to part.
+pub fn masked_distance(a: &[Planar], b: &[Planar], masks: &[Planar]) -> Result<f64, MatchError> {
+    if a.len() != b.len() || a.len() != masks.len() {
+        return Err(FeatureError::LayerMismatch.into());
+    }
+    let mut total = 0.0f64;
+    for ((fa, fb), m) in a.iter().zip(b).zip(masks) {
+        let p = fa.width * fa.height;
+        if (fa.channels, fa.width, fa.height) != (fb.channels, fb.width, fb.height)
+            || (m.width, m.height) != (fa.width, fa.height)
+        {
+            return Err(FeatureError::LayerMismatch.into());
+        }
+        let (mut layer, mut weight) = (0.0f64, 0.0f64);
+        for (i, &w) in m.data[..p].iter().enumerate() {
+            if w <= 0.0 {
+                continue;
+            }
+            let norm = |f: &Planar| {
+                (0..f.channels)
+                    .map(|c| f.data[c * p + i].powi(2))
+                    .sum::<f32>()
+                    .sqrt()
+                    + 1e-10
+            };
+            let (na, nb) = (norm(fa), norm(fb));
+            let d: f32 = (0..fa.channels)
+                .map(|c| (fa.data[c * p + i] / na - fb.data[c * p + i] / nb).powi(2))
+                .sum();
+            layer += f64::from(w * d);
+            weight += f64::from(w);
+        }
+        if weight > 0.0 {
+            total += layer / weight;
+        }
+    }
+    Ok(total)
 }
 
 /// A `width x height` window of a tileable image starting at `(x0, y0)`,
@@ -321,12 +474,23 @@ pub fn material_loss(
             let x0 = place(rw, full.width, &mut rng) as f64;
             let y0 = place(rh, full.height, &mut rng) as f64;
             let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
-            let rect = wrapped_window(level, lx, ly, lw, lh)
+            let mut rect = wrapped_window(level, lx, ly, lw, lh)
                 .resize(ww, wh)
-                .map_err(|_| MatchError::EmptyMask)?
+                .map_err(|_| MatchError::EmptyMask)?;
+            expose_like(
+                &mut rect,
+                &query.mask,
+                query.luminance,
+                params.exposure_range,
+            );
+            let rect = rect
                 .masked(&query.mask)
                 .map_err(|_| MatchError::EmptyMask)?;
-            sum += normalised_distance(&query.features, &extractor.features(&rect)?)?;
+            sum += masked_distance(
+                &query.features,
+                &extractor.features(&rect)?,
+                &query.layer_masks,
+            )?;
         }
         per_scale.push(sum / params.rectangles as f64);
     }
@@ -560,5 +724,176 @@ mod tests {
         assert_eq!(work_dims(r(400, 200), 128), (128, 64));
         assert_eq!(work_dims(r(60, 30), 128), (60, 30));
         assert_eq!(work_dims(r(100, 4), 128), (400, 16));
+    }
+
+    /// A constant RGB image.
+    fn flat(w: usize, h: usize, rgb: [f32; 3]) -> Planar {
+        Planar::from_fn(3, w, h, |c, _, _| rgb[c])
+    }
+
+    #[test]
+    fn exposure_follows_the_crop_within_its_range() {
+        let mask = Planar::from_fn(1, 8, 8, |_, x, _| if x < 4 { 1.0 } else { 0.0 });
+        let grey = |v: f32| {
+            let mut p = flat(8, 8, [v; 3]);
+            // Off the mask the rectangle is white: it must not count.
+            for y in 0..8 {
+                for c in 0..3 {
+                    p.data[(c * 8 + y) * 8 + 6] = 1.0;
+                }
+            }
+            p
+        };
+        let lum = |v: f32| f64::from(v.powf(GAMMA));
+        assert!((masked_luminance(&grey(0.5), &mask) - lum(0.5)).abs() < 1e-6);
+        // Half the luminance is within two stops: matched exactly.
+        let mut rect = grey(0.5);
+        expose_like(&mut rect, &mask, lum(0.5) / 2.0, 4.0);
+        assert!((masked_luminance(&rect, &mask) - lum(0.5) / 2.0).abs() < 1e-6);
+        // A hundredth is not: the gain stops at a quarter.
+        let mut rect = grey(0.5);
+        expose_like(&mut rect, &mask, lum(0.5) / 100.0, 4.0);
+        assert!((masked_luminance(&rect, &mask) - lum(0.5) / 4.0).abs() < 1e-6);
+        // Brightening clips at white; a range of 1 changes nothing.
+        let mut rect = grey(0.9);
+        expose_like(&mut rect, &mask, 1.0, 4.0);
+        assert!(rect.data.iter().all(|&v| v <= 1.0));
+        let mut rect = grey(0.5);
+        expose_like(&mut rect, &mask, lum(0.5) / 2.0, 1.0);
+        assert_eq!(rect, grey(0.5));
+    }
+
+    #[test]
+    fn the_backdrop_sets_the_white_balance() {
+        // A reddish backdrop around a blue object: the gains make the backdrop grey.
+        let backdrop = [0.85, 0.75, 0.74];
+        let mut img = flat(40, 30, backdrop);
+        for y in 10..20 {
+            for x in 10..30 {
+                img.data[(2 * 30 + y) * 40 + x] = 0.9;
+            }
+        }
+        let g = backdrop_gains(&img);
+        let balanced: Vec<f32> = (0..3).map(|c| backdrop[c].powf(GAMMA) * g[c]).collect();
+        assert!((balanced[0] - balanced[1]).abs() < 1e-4, "{balanced:?}");
+        assert!((balanced[1] - balanced[2]).abs() < 1e-4, "{balanced:?}");
+        assert!(g[0] < 1.0 && g[1] > 1.0);
+        // A grey backdrop needs nothing; a saturated one is left mostly alone.
+        assert!(
+            backdrop_gains(&flat(20, 20, [0.6; 3]))
+                .iter()
+                .all(|v| (v - 1.0).abs() < 1e-5)
+        );
+        let green = backdrop_gains(&flat(20, 20, [0.1, 0.9, 0.1]));
+        assert_eq!(
+            green,
+            [
+                WHITE_BALANCE_LIMITS.1,
+                WHITE_BALANCE_LIMITS.0,
+                WHITE_BALANCE_LIMITS.1
+            ]
+        );
+    }
+
+    #[test]
+    fn the_masked_distance_only_sees_the_part() {
+        let builtin = Builtin::new();
+        let a = stripes(8.0, 0.0, [0.8, 0.3, 0.3])
+            .crop(Rect {
+                x: 0,
+                y: 0,
+                width: 48,
+                height: 40,
+            })
+            .unwrap();
+        let b = checker(8, [0.3, 0.3, 0.9])
+            .crop(Rect {
+                x: 0,
+                y: 0,
+                width: 48,
+                height: 40,
+            })
+            .unwrap();
+        let fa = builtin.features(&a).unwrap();
+        let fb = builtin.features(&b).unwrap();
+        let ones: Vec<Planar> = fa
+            .iter()
+            .map(|f| Planar::from_fn(1, f.width, f.height, |_, _, _| 1.0))
+            .collect();
+        // With the whole image as the part, it is eq. 1's normalised distance.
+        let full = masked_distance(&fa, &fb, &ones).unwrap();
+        let plain = super::super::normalised_distance(&fa, &fb).unwrap();
+        assert!((full - plain).abs() < 1e-6 * plain, "{full} vs {plain}");
+        // With the left quarter of each map as the part, the rest of `b`'s maps can be anything.
+        let left: Vec<Planar> = fa
+            .iter()
+            .map(|f| {
+                Planar::from_fn(1, f.width, f.height, |_, x, _| {
+                    if x < f.width / 4 { 1.0 } else { 0.0 }
+                })
+            })
+            .collect();
+        let scrambled: Vec<Planar> = fb
+            .iter()
+            .map(|f| {
+                let mut g = f.clone();
+                let (w, n) = (f.width, f.width * f.height);
+                for (i, v) in g.data.iter_mut().enumerate() {
+                    if (i % n) % w >= w / 4 {
+                        *v = (i % 7) as f32;
+                    }
+                }
+                g
+            })
+            .collect();
+        let d1 = masked_distance(&fa, &fb, &left).unwrap();
+        let d2 = masked_distance(&fa, &scrambled, &left).unwrap();
+        assert!(d1 > 0.0 && (d1 - d2).abs() < 1e-9 * d1, "{d1} vs {d2}");
+        assert!(masked_distance(&fa, &scrambled, &ones).unwrap() > full);
+        assert!(masked_distance(&fa, &fb, &left[..2]).is_err());
+    }
+
+    #[test]
+    fn a_darker_reference_still_finds_its_material() {
+        // The reference shows `bright` stripes at a third of their linear
+        // exposure; `dim` has the darker colour but another texture. Without
+        // exposure compensation the darker material is closer.
+        let bright = Exemplar::new(
+            "bright_stripes",
+            "fabric",
+            stripes(8.0, 0.0, [0.95, 0.9, 0.85]),
+        );
+        let dim_colour = [0.95f32, 0.9, 0.85].map(|c| (c.powf(GAMMA) / 3.0).powf(1.0 / GAMMA));
+        let dim = Exemplar::new("dim_checker", "fabric", checker(32, dim_colour));
+        let dark = stripes(8.0, 0.0, [0.95, 0.9, 0.85])
+            .map_data(|v| (v.powf(GAMMA) / 3.0).powf(1.0 / GAMMA));
+        let (img, mask) = reference(&dark, 256.0);
+        let builtin = Builtin::new();
+        let lib = [bright, dim];
+        let cats = categories(&["fabric"]);
+        let run = |exposure_range: f64| {
+            let params = MatchParams {
+                rectangles: 2,
+                scales: vec![256],
+                exposure_range,
+                ..MatchParams::default()
+            };
+            let query = prepare_query(&img, &mask, &builtin, &params).unwrap();
+            match_part(&query, &lib, &cats, &builtin, &params, 5).unwrap()
+        };
+        let on = run(DEFAULT_EXPOSURE_RANGE);
+        assert_eq!(
+            on.best().unwrap().material,
+            "bright_stripes",
+            "{:#?}",
+            on.candidates
+        );
+        let off = run(1.0);
+        assert_eq!(
+            off.best().unwrap().material,
+            "dim_checker",
+            "{:#?}",
+            off.candidates
+        );
     }
 }

@@ -53,6 +53,10 @@ crate::stage_params! {
         pub work_size: usize = matching::DEFAULT_WORK_SIZE,
         /// Feature extractor: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}` (`vgg19`; optional `layers`).
         pub features: FeatureSpec = FeatureSpec::default(),
+        /// Each rectangle's linear exposure follows the crop's mean luminance by at most this factor either way (1: off).
+        pub exposure_range: f64 = matching::DEFAULT_EXPOSURE_RANGE,
+        /// Neutralise the reference's colour cast, read on its backdrop (the image border).
+        pub white_balance: bool = true,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
     }
@@ -65,6 +69,8 @@ impl MaterialsMatchParams {
             scales: self.scales.clone(),
             rectangles: self.rectangles,
             work_size: self.work_size,
+            exposure_range: self.exposure_range,
+            white_balance: self.white_balance,
         }
     }
 }
@@ -262,7 +268,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
@@ -311,6 +317,9 @@ impl StageKind for MaterialsMatch {
         }
         if !(params.alpha.is_finite() && params.alpha > 0.0) {
             return Err("`alpha` must be positive".into());
+        }
+        if !(params.exposure_range.is_finite() && params.exposure_range >= 1.0) {
+            return Err("`exposure_range` must be at least 1".into());
         }
         Ok(())
     }
