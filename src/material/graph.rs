@@ -801,6 +801,11 @@ fn float_str(v: f32) -> String {
     }
 }
 
+/// An f32 as the f64 of its shortest decimal, for messages.
+fn shortest(x: f32) -> f64 {
+    x.to_string().parse().unwrap_or(f64::from(x))
+}
+
 fn format_value(kind: &ParamKind, v: &ParamValue) -> String {
     match (kind, v) {
         (ParamKind::Enum { choices, .. }, ParamValue::Enum(i)) => {
@@ -873,9 +878,18 @@ fn parse_params(spec: &'static OpSpec, table: &toml::Table) -> Result<Vec<ParamV
         values[i] = match &spec.params[i].kind {
             ParamKind::Float { min, max, .. } => {
                 let x = number(v).ok_or_else(|| ty("a number"))?;
-                // In f32, the params' type: a bound written as its shortest
-                // decimal (`0.2`) reads back as an f64 just outside the f32.
-                range(f64::from(x as f32), *min as f64, *max as f64)?;
+                // Checked in f32, the params' type: a bound written as its
+                // shortest decimal (`0.2`) reads back as an f64 just outside
+                // the f32. Reported as written, against the bounds as their
+                // shortest decimals (`0.1`, not `0.10000000149011612`).
+                if !(*min..=*max).contains(&(x as f32)) {
+                    return Err(Problem::OutOfRange {
+                        param: name.clone(),
+                        value: x,
+                        min: shortest(*min),
+                        max: shortest(*max),
+                    });
+                }
                 ParamValue::Float(x as f32)
             }
             ParamKind::Int { min, max, .. } => {

@@ -12,9 +12,10 @@
 //!   (`material::image::par_rows_sum`, `par_rows_multi`, `par_scatter`) now
 //!   keep one accumulator per row or per one of a fixed number of bands and
 //!   add them in order; the scene renderer's adjoint (`render::shade`,
-//!   `Shaded::backward`) cut its pixels into `current_num_threads()` bands,
-//!   and now into a fixed number (`ADJOINT_BANDS`, on the `optimize`
-//!   branch). Everything else parallel writes disjoint pixels or rows
+//!   `Shaded::backward`, which `materials.optimize` differentiates through)
+//!   cut its pixels into `current_num_threads()` bands, and now into a fixed
+//!   number (`ADJOINT_BANDS`). Everything else parallel writes disjoint
+//!   pixels or rows
 //!   (`par_chunks_mut`) or collects in order, and reduces serially.
 //! - **Wall-clock timings in published files** (fixed). `materials.export`
 //!   wrote `timings_s` into `provenance.json` and `preview.relight` wrote
@@ -132,10 +133,12 @@ fn two_runs_from_empty_caches_write_identical_outputs() {
         "determinism: {} stage outputs compared, stages {stages:?}",
         outputs.len()
     );
-    assert!(
-        stages.contains("exemplars") && stages.contains("match"),
-        "{stages:?}"
-    );
+    let workflow =
+        texpro_flow::workflow::Workflow::load(&demo, &texpro_flow::workflow::Overrides::default())
+            .unwrap();
+    let every: std::collections::BTreeSet<&str> =
+        workflow.stages.iter().map(|s| s.name.as_str()).collect();
+    assert_eq!(stages, every, "not every stage of the demo ran");
     let other = cached_outputs(&b.path("cache"), "demo");
     for (key, files) in &outputs {
         assert_eq!(
