@@ -73,7 +73,10 @@ pub struct Provenance {
     pub inputs: BTreeMap<String, Vec<InputDigest>>,
     /// The fit: parts, lights, final losses, and the optimiser's own provenance.
     pub fit: serde_json::Value,
-    /// What was exported: resolution, formats, files.
+    /// What was exported: resolution, formats, files. (No wall-clock
+    /// timings: they differ on every run, and the published files must be
+    /// byte-identical given the seed; the stage records them as notes of its
+    /// cache entry instead.)
     pub export: serde_json::Value,
 }
 
@@ -141,7 +144,6 @@ impl Provenance {
             export: serde_json::json!({
                 "size": report.size,
                 "formats": report.formats,
-                // No timings: the file is a cached output, the same on every run.
                 "files": report.files,
             }),
         }

@@ -4,8 +4,10 @@
 mod bad_inputs;
 mod concurrency;
 mod corpus;
+mod datasets;
 mod determinism;
 mod disk;
+mod eval;
 mod export;
 mod fake_a1111;
 mod fuzz;
