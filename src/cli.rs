@@ -166,7 +166,7 @@ pub enum Command {
         #[command(subcommand)]
         command: MaterialsCommand,
     },
-    /// Benchmarks (not tests): `bench materials`, `bench raycast`.
+    /// Benchmarks (not tests): `bench materials`, `bench raycast`, `bench optimize`.
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
@@ -288,6 +288,26 @@ pub enum BenchCommand {
         views: u32,
         #[arg(long, default_value_t = 512)]
         size: u32,
+        #[arg(long, value_name = "DIR")]
+        export: Option<PathBuf>,
+    },
+    /// Time of one Adam iteration of the material fit (2 views at 512^2 by
+    /// default) and of a whole default fit; `--export` writes the scene for
+    /// the Mitsuba peer (`benches/peers/mitsuba_iteration.py`).
+    Optimize {
+        #[arg(long, value_name = "PATH")]
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        views: usize,
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, default_value_t = 10)]
+        iterations: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the whole default fit.
+        #[arg(long)]
+        no_full_fit: bool,
         #[arg(long, value_name = "DIR")]
         export: Option<PathBuf>,
     },
@@ -988,6 +1008,53 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 Err(err) => {
                     eprintln!("error: {err}");
                     EXIT_INVALID
+                }
+            }
+        }
+        BenchCommand::Optimize {
+            mesh,
+            views,
+            size,
+            iterations,
+            repeats,
+            no_full_fit,
+            export,
+        } => {
+            let library = match library(dirs) {
+                Ok(library) => library,
+                Err(code) => return code,
+            };
+            if views == 0 || !(16..=4096).contains(&size) || iterations < 2 {
+                eprintln!(
+                    "error: `--views` must be >= 1, `--size` in [16, 4096], `--iterations` >= 2"
+                );
+                return EXIT_INVALID;
+            }
+            let mesh = match crate::geometry::load(&mesh, &crate::geometry::LoadOptions::default())
+            {
+                Ok((mesh, _)) => mesh,
+                Err(err) => {
+                    eprintln!("error: `{}`: {err}", mesh.display());
+                    return EXIT_INVALID;
+                }
+            };
+            let options = crate::optim::bench::OptimizeBenchOptions {
+                views,
+                size,
+                iterations,
+                repeats,
+                full_fit: !no_full_fit,
+                export,
+            };
+            let extractor = crate::features::Builtin::new();
+            match crate::optim::bench::bench_optimize(&mesh, &library, &extractor, &options) {
+                Ok(report) => {
+                    print!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
                 }
             }
         }

@@ -27,12 +27,13 @@ use glam::Vec3;
 use serde::{Deserialize, Serialize};
 
 use crate::features::FeatureExtractor;
+use crate::geometry::Camera;
 use crate::geometry::render::{part_mask, part_pixel_counts};
 use crate::geometry::views::{DEFAULT_PIXEL_THRESHOLD, ViewGrid, select_views};
 use crate::geometry::{Bounds, Mesh};
 use crate::material::graph::{Graph, Maps};
 use crate::material::library::Library;
-use crate::optim::fit::{FitOptions, FitPart, FitView, LossCurve, fit};
+use crate::optim::fit::{FitOptions, FitPart, FitTimings, FitView, LossCurve, fit};
 use crate::optim::loss::{PartMask, ViewTarget, masked_psnr};
 use crate::render::prepare::{PreparedView, RenderOptions};
 use crate::render::scene::{AreaLight, RoomOptions, Scene};
@@ -58,6 +59,9 @@ pub struct RecoverOptions {
     pub resolution: u32,
     /// Held-out views to relight.
     pub held_out_views: usize,
+    /// Fit in at most this many of the selected views (0: all of them);
+    /// parts assigned to a later view are not fitted.
+    pub max_views: usize,
     pub fit: FitOptions,
     pub render: RenderOptions,
     pub room: RoomOptions,
@@ -78,6 +82,7 @@ impl Default for RecoverOptions {
             uv_scale: 2.0,
             resolution: 256,
             held_out_views: 3,
+            max_views: 0,
             fit: FitOptions::default(),
             render: RenderOptions::default(),
             room: RoomOptions::default(),
@@ -148,6 +153,15 @@ pub struct RecoverReport {
     /// Hidden and fitted light radiances.
     pub true_lights: Vec<[f32; 3]>,
     pub fitted_lights: Vec<[f32; 3]>,
+    /// Where the fit's time went.
+    #[serde(skip)]
+    pub timings: FitTimings,
+    /// The cameras of the fitted views and the hidden materials' maps (for
+    /// peers that render the same scene).
+    #[serde(skip)]
+    pub cameras: Vec<Camera>,
+    #[serde(skip)]
+    pub true_maps: Vec<Maps>,
     /// Per fitted view, then per held-out view: reference and fitted renders.
     #[serde(skip)]
     pub images: Vec<(String, DisplayImage)>,
@@ -419,7 +433,13 @@ pub fn recover(
     let bounds = mesh.bounds().ok_or(RecoverError::NothingVisible)?;
     let scene = Scene::adaptive(&bounds, &options.room);
     let renderer = SceneRenderer::new(mesh, &scene, &options.render)?;
-    let views = choose_views(mesh, &renderer, options)?;
+    let mut views = choose_views(mesh, &renderer, options)?;
+    if options.max_views > 0 && views.selected.len() > options.max_views {
+        views.selected.truncate(options.max_views);
+        for a in &mut views.assigned {
+            *a = a.filter(|&i| i < options.max_views);
+        }
+    }
     if views.selected.is_empty() {
         return Err(RecoverError::NothingVisible);
     }
@@ -568,6 +588,13 @@ pub fn recover(
         total_time: start_time.elapsed(),
         true_lights,
         fitted_lights: result.radiance,
+        timings: result.timings,
+        cameras: views
+            .selected
+            .iter()
+            .map(|&v| views.candidates[v].camera)
+            .collect(),
+        true_maps,
         images,
     })
 }

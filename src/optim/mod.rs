@@ -4,6 +4,7 @@
 //! section 3.5 over the scene renderer of [`crate::render`].
 
 pub mod adam;
+pub mod bench;
 pub mod fit;
 pub mod loss;
 pub mod schedule;
