@@ -166,12 +166,13 @@ pub enum Command {
         #[command(subcommand)]
         command: MaterialsCommand,
     },
-    /// Benchmarks (not tests): `bench materials`, `bench raycast`.
+    /// Benchmarks (not tests): `bench materials`, `bench raycast`, `bench optimize`.
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
     },
-    /// Evaluations that need no AI service.
+    /// Evaluations of the method: `eval run WF` scores a finished run,
+    /// `eval recover` fits known materials back (no AI service).
     Eval {
         #[command(subcommand)]
         command: EvalCommand,
@@ -229,6 +230,23 @@ pub enum MaterialsCommand {
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
+    /// Score the latest run of a workflow with synthetic references against
+    /// their hidden ground truth, per item and part: agent category (top-1,
+    /// top-3), matched material, fit PSNR, relit PSNR in held-out views under
+    /// held-out light; prints a table and writes a CSV.
+    Run {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Where to write the CSV (default `<out>/eval.csv`).
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+        /// Side of the relit images in pixels.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().resolution)]
+        resolution: u32,
+        /// Rays per pixel of the relit images.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().samples)]
+        samples: u32,
+    },
     /// Render known library materials (perturbed) on a mesh with the fit's
     /// renderer, fit them back from the library's, and report masked PSNR in
     /// the fitted views and in held-out views under held-out light.
@@ -270,6 +288,26 @@ pub enum BenchCommand {
         views: u32,
         #[arg(long, default_value_t = 512)]
         size: u32,
+        #[arg(long, value_name = "DIR")]
+        export: Option<PathBuf>,
+    },
+    /// Time of one Adam iteration of the material fit (2 views at 512^2 by
+    /// default) and of a whole default fit; `--export` writes the scene for
+    /// the Mitsuba peer (`benches/peers/mitsuba_iteration.py`).
+    Optimize {
+        #[arg(long, value_name = "PATH")]
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        views: usize,
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, default_value_t = 10)]
+        iterations: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the whole default fit.
+        #[arg(long)]
+        no_full_fit: bool,
         #[arg(long, value_name = "DIR")]
         export: Option<PathBuf>,
     },
@@ -973,6 +1011,53 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 }
             }
         }
+        BenchCommand::Optimize {
+            mesh,
+            views,
+            size,
+            iterations,
+            repeats,
+            no_full_fit,
+            export,
+        } => {
+            let library = match library(dirs) {
+                Ok(library) => library,
+                Err(code) => return code,
+            };
+            if views == 0 || !(16..=4096).contains(&size) || iterations < 2 {
+                eprintln!(
+                    "error: `--views` must be >= 1, `--size` in [16, 4096], `--iterations` >= 2"
+                );
+                return EXIT_INVALID;
+            }
+            let mesh = match crate::geometry::load(&mesh, &crate::geometry::LoadOptions::default())
+            {
+                Ok((mesh, _)) => mesh,
+                Err(err) => {
+                    eprintln!("error: `{}`: {err}", mesh.display());
+                    return EXIT_INVALID;
+                }
+            };
+            let options = crate::optim::bench::OptimizeBenchOptions {
+                views,
+                size,
+                iterations,
+                repeats,
+                full_fit: !no_full_fit,
+                export,
+            };
+            let extractor = crate::features::Builtin::new();
+            match crate::optim::bench::bench_optimize(&mesh, &library, &extractor, &options) {
+                Ok(report) => {
+                    print!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
         BenchCommand::Materials => {
             let library = match library(dirs) {
                 Ok(library) => library,
@@ -990,6 +1075,15 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
 }
 
 fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
+    if let EvalCommand::Run {
+        workflow,
+        csv,
+        resolution,
+        samples,
+    } = command
+    {
+        return cmd_eval_run(&workflow, csv.as_deref(), resolution, samples);
+    }
     let library = match library(dirs) {
         Ok(library) => library,
         Err(code) => return code,
@@ -1035,6 +1129,54 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
                     1
                 }
             }
+        }
+        EvalCommand::Run { .. } => EXIT_INVALID,
+    }
+}
+
+fn cmd_eval_run(
+    args: &WorkflowArgs,
+    csv: Option<&std::path::Path>,
+    resolution: u32,
+    samples: u32,
+) -> i32 {
+    use crate::eval::table;
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    if !(1..=4096).contains(&resolution) || !(1..=1024).contains(&samples) {
+        eprintln!("error: `--resolution` must be in [1, 4096] and `--samples` in [1, 1024]");
+        return EXIT_INVALID;
+    }
+    let options = table::RelitOptions {
+        resolution,
+        samples,
+        ..Default::default()
+    };
+    let result = match table::evaluate(&workflow, &options) {
+        Ok(result) => result,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return match err {
+                table::EvalError::Session(_) => EXIT_INVALID,
+                _ => 1,
+            };
+        }
+    };
+    let _ = table::print_table(&result, &mut std::io::stdout().lock());
+    let path = csv.map_or_else(
+        || workflow.out_dir.join("eval.csv"),
+        std::path::Path::to_path_buf,
+    );
+    match table::write_csv(&result, &path) {
+        Ok(()) => {
+            println!("{}", path.display());
+            0
+        }
+        Err(err) => {
+            eprintln!("error: {err}");
+            1
         }
     }
 }
