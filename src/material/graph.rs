@@ -873,9 +873,17 @@ fn parse_params(spec: &'static OpSpec, table: &toml::Table) -> Result<Vec<ParamV
         values[i] = match &spec.params[i].kind {
             ParamKind::Float { min, max, .. } => {
                 let x = number(v).ok_or_else(|| ty("a number"))?;
-                // In f32, the params' type: a bound written as its shortest
-                // decimal (`0.2`) reads back as an f64 just outside the f32.
-                range(f64::from(x as f32), *min as f64, *max as f64)?;
+                // Checked in f32, the params' type (a bound written as its
+                // shortest decimal, `0.2`, reads back as an f64 just outside
+                // the f32), but reported as written.
+                range(f64::from(x as f32), *min as f64, *max as f64).map_err(|_| {
+                    Problem::OutOfRange {
+                        param: name.clone(),
+                        value: x,
+                        min: *min as f64,
+                        max: *max as f64,
+                    }
+                })?;
                 ParamValue::Float(x as f32)
             }
             ParamKind::Int { min, max, .. } => {
