@@ -224,8 +224,12 @@ pub enum MaterialsCommand {
 
 #[derive(Debug, Subcommand)]
 pub enum BenchCommand {
-    /// Forward and forward+backward time of the library's largest graph at 512^2 and 2048^2.
-    Materials,
+    /// Forward and forward+backward time of the library's most expensive graph
+    /// (or `--material NAME`) at 512^2 and 2048^2.
+    Materials {
+        #[arg(long, value_name = "NAME")]
+        material: Option<String>,
+    },
     /// BVH build time and primary-ray throughput (Mrays/s) over the part masks
     /// of all candidate views; `--export` writes the rays for the Open3D peer
     /// (`benches/peers/raycast_open3d.py`).
@@ -938,12 +942,16 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 }
             }
         }
-        BenchCommand::Materials => {
+        BenchCommand::Materials { material } => {
             let library = match library(dirs) {
                 Ok(library) => library,
                 Err(code) => return code,
             };
-            match crate::material::commands::bench(&library, &mut std::io::stdout().lock()) {
+            match crate::material::commands::bench(
+                &library,
+                material.as_deref(),
+                &mut std::io::stdout().lock(),
+            ) {
                 Ok(()) => 0,
                 Err(err) => {
                     eprintln!("error: {err}");

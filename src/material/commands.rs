@@ -151,26 +151,39 @@ pub fn fit(
     Ok(report)
 }
 
-/// Side at which [`bench`] times every material to find the most expensive.
-const BENCH_PICK_SIZE: usize = 256;
+/// Side at which [`bench`] times every material to find the most expensive
+/// (fine enough that fBm octaves faded out at small sizes count).
+const BENCH_PICK_SIZE: usize = 512;
 
 /// `bench materials`: forward and forward+backward time of the library's
 /// most expensive graph (the slowest forward at [`BENCH_PICK_SIZE`], which
 /// is not always the one with the most nodes) at 512^2 and 2048^2: the
 /// median of several runs, with the machine's load average (the bench
 /// machine is shared, so the load says how far to trust the figures), and
-/// where the time goes per node.
-pub fn bench(lib: &Library, out: &mut dyn Write) -> Result<(), CommandError> {
+/// where the time goes per node. `only` benchmarks that material instead.
+pub fn bench(lib: &Library, only: Option<&str>, out: &mut dyn Write) -> Result<(), CommandError> {
     let time = |f: &mut dyn FnMut()| {
         let t = Instant::now();
         f();
         t.elapsed().as_secs_f64()
     };
+    // Wall time and the process's CPU time of one run.
+    let time_cpu = |f: &mut dyn FnMut()| {
+        let c = cpu_seconds();
+        let wall = time(f);
+        (wall, cpu_seconds().zip(c).map(|(b, a)| b - a))
+    };
+    if let Some(name) = only {
+        lib.get(name).ok_or_else(|| CommandError::UnknownMaterial {
+            name: name.to_string(),
+        })?;
+    }
     let mut costs: Vec<(f64, &Graph)> = lib
         .materials()
         .iter()
+        .filter(|e| only.is_none_or(|n| e.graph.meta.name == n))
         .map(|e| {
-            let best = (0..3)
+            let best = (0..2)
                 .map(|_| {
                     time(&mut || {
                         e.graph.evaluate(BENCH_PICK_SIZE);
@@ -201,23 +214,42 @@ pub fn bench(lib: &Library, out: &mut dyn Write) -> Result<(), CommandError> {
         rayon::current_num_threads(),
         load_average()
     )?;
+    writeln!(
+        out,
+        "(wall: median of the runs; cpu: median CPU seconds of the process per run, \
+         which a loaded machine does not inflate as much: on idle cores, wall ~ cpu / threads)"
+    )?;
     for (size, reps) in [(512usize, 9usize), (2048, 5)] {
-        let mut fwd = Vec::with_capacity(reps);
-        let mut both = Vec::with_capacity(reps);
+        let (mut fwd, mut fwd_cpu) = (Vec::with_capacity(reps), Vec::new());
+        let (mut both, mut both_cpu) = (Vec::with_capacity(reps), Vec::new());
         for _ in 0..reps {
-            fwd.push(time(&mut || {
+            let (w, c) = time_cpu(&mut || {
                 g.evaluate(size);
-            }));
-            both.push(time(&mut || {
+            });
+            fwd.push(w);
+            fwd_cpu.extend(c);
+            let (w, c) = time_cpu(&mut || {
                 let (_, tape) = g.evaluate_with_tape(size);
                 g.backward(&tape, &unit_grads(size));
-            }));
+            });
+            both.push(w);
+            both_cpu.extend(c);
         }
+        let cpu = |v: &mut Vec<f64>| {
+            if v.is_empty() {
+                "n/a".to_string()
+            } else {
+                format!("{:.0} ms", median(v) * 1e3)
+            }
+        };
         writeln!(
             out,
-            "{size:>5}^2  forward {:8.1} ms  forward+backward {:8.1} ms  (median of {reps}; forward min {:.1}, max {:.1})",
+            "{size:>5}^2  forward {:8.1} ms (cpu {})  forward+backward {:8.1} ms (cpu {})  \
+             [{reps} runs; forward min {:.1}, max {:.1}]",
             median(&mut fwd) * 1e3,
+            cpu(&mut fwd_cpu),
             median(&mut both) * 1e3,
+            cpu(&mut both_cpu),
             fwd[0] * 1e3,
             fwd[reps - 1] * 1e3,
         )?;
@@ -261,6 +293,18 @@ fn median(v: &mut [f64]) -> f64 {
     } else {
         0.5 * (v[m - 1] + v[m])
     }
+}
+
+/// User plus system CPU seconds of this process so far (Linux, from
+/// `/proc/self/stat` at the usual 100 ticks per second), or `None`.
+fn cpu_seconds() -> Option<f64> {
+    let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
+    // Fields after the command name (which is in parentheses and may hold
+    // spaces): state is field 3, utime and stime are fields 14 and 15.
+    let rest = &stat[stat.rfind(')')? + 2..];
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    Some(ticks / 100.0)
 }
 
 /// The 1, 5 and 15 minute load averages (Linux), or `unknown`.
@@ -334,6 +378,6 @@ mod bench_tests {
     #[ignore = "a benchmark, not a test"]
     fn bench_materials() {
         let lib = super::Library::embedded().expect("library");
-        super::bench(&lib, &mut std::io::stdout()).expect("bench");
+        super::bench(&lib, None, &mut std::io::stdout()).expect("bench");
     }
 }

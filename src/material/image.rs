@@ -32,7 +32,13 @@ pub fn coord(i: usize, n: usize) -> f32 {
 pub fn lerp_taps(x: f32, n: usize) -> (usize, usize, f32) {
     let f = x.floor();
     let t = x - f;
-    let i0 = (f as i64).rem_euclid(n as i64) as usize;
+    let (k, m) = (f as i64, n as i64);
+    // Most lookups land inside the tile: skip the division there.
+    let i0 = if (0..m).contains(&k) {
+        k
+    } else {
+        k.rem_euclid(m)
+    } as usize;
     let i1 = if i0 + 1 == n { 0 } else { i0 + 1 };
     (i0, i1, t)
 }

@@ -188,6 +188,9 @@ fn safe_pow(t: f32, e: f32) -> (f32, f32, f32) {
         let y0 = POW_LINEAR_BELOW.powf(e);
         let y = y0 * t / POW_LINEAR_BELOW;
         (y, y0 / POW_LINEAR_BELOW, y * POW_LINEAR_BELOW.ln())
+    } else if e == 1.0 {
+        // The common neutral gamma: no `powf` per pixel (same values).
+        (t, 1.0, t * t.ln())
     } else {
         let y = t.powf(e);
         (y, e * y / t, y * t.ln())

@@ -483,11 +483,25 @@ pub static NORMAL: OpSpec = OpSpec {
     )],
     output: OutKind::Colour,
     forward: |p, ins, n| {
-        let grad = gradient(ins[0].expect("height"), 1);
+        let h = ins[0].expect("height");
         let s = p.f("intensity");
+        // The central differences of [`gradient`] (stencil 1), inline: this
+        // op runs on every material at full size, and the 2-channel gradient
+        // image would cost a pass over memory of its own.
+        let scale = n as f32 / 2.0;
         Image::from_rows(n, 3, |j, row| {
+            let (up, down) = (
+                &h.data[((j + n - 1) % n) * n..],
+                &h.data[((j + 1) % n) * n..],
+            );
+            let here = &h.data[j * n..(j + 1) * n];
             for i in 0..n {
-                let (hu, hv) = (grad.data[2 * (j * n + i)], grad.data[2 * (j * n + i) + 1]);
+                let (im, ip) = (
+                    if i == 0 { n - 1 } else { i - 1 },
+                    if i + 1 == n { 0 } else { i + 1 },
+                );
+                let hu = (here[ip] - here[im]) * scale;
+                let hv = (down[i] - up[i]) * scale;
                 let w = [-s * hu, s * hv, 1.0];
                 let l = (w[0] * w[0] + w[1] * w[1] + 1.0).sqrt();
                 for k in 0..3 {
@@ -508,9 +522,9 @@ pub static NORMAL: OpSpec = OpSpec {
                 let w = [-s * hu, s * hv, 1.0];
                 let l = (w[0] * w[0] + w[1] * w[1] + 1.0).sqrt();
                 let nv = w.map(|x| x / l);
-                let dn: Vec<f32> = (0..3).map(|k| 0.5 * d.data[(j * n + i) * 3 + k]).collect();
+                let dn: [f32; 3] = std::array::from_fn(|k| 0.5 * d.data[(j * n + i) * 3 + k]);
                 let ndot = nv[0] * dn[0] + nv[1] * dn[1] + nv[2] * dn[2];
-                let dw: Vec<f32> = (0..3).map(|k| (dn[k] - nv[k] * ndot) / l).collect();
+                let dw: [f32; 3] = std::array::from_fn(|k| (dn[k] - nv[k] * ndot) / l);
                 acc[0] += (dw[0] * -hu + dw[1] * hv) as f64;
                 rows[0][2 * i] = dw[0] * -s;
                 rows[0][2 * i + 1] = dw[1] * s;
