@@ -4,13 +4,16 @@
 mod bad_inputs;
 mod concurrency;
 mod corpus;
+mod datasets;
 mod determinism;
 mod disk;
+mod eval;
 mod export;
 mod fake_a1111;
 mod fuzz;
 mod harness;
 mod kill;
+mod optimize;
 mod report;
 mod runner;
 mod security;
