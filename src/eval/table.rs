@@ -224,7 +224,8 @@ fn agent_is_oracle(workflow: &Workflow) -> bool {
             matches!(
                 spec.parsed.backend,
                 crate::services::BackendConfig::Mock(MockAgentConfig {
-                    mode: MockMode::Oracle
+                    mode: MockMode::Oracle,
+                    ..
                 })
             )
         })

@@ -184,3 +184,31 @@ fn eval_scores_a_demo_run_against_its_ground_truth() {
         );
     }
 }
+
+/// References from a real diffusion server (a stand-in A1111) carry no ground
+/// truth: the table has no numbers and says why.
+#[test]
+fn eval_of_a_real_service_run_invents_nothing() {
+    use crate::fake_a1111::{FakeA1111, image_answer, references_workflow, write_views};
+    let server = FakeA1111::start(|seen| image_answer(seen, &serde_json::json!({})));
+    let project = Project::new();
+    write_views(&project.path("fixture"), None);
+    project.file(
+        "items.jsonl",
+        "{\"id\": \"chair\", \"prompt\": \"a chair\"}\n",
+    );
+    project.file(
+        "wf.toml",
+        &references_workflow(&project.path("fixture"), &server.url, None),
+    );
+    project.run(&["run", "wf.toml"]).success();
+    let eval = project
+        .run(&["eval", "run", "wf.toml", "--csv", "table.csv"])
+        .success();
+    let stdout = eval.stdout();
+    assert!(stdout.contains("real diffusion service"), "{stdout}");
+    let csv = std::fs::read_to_string(project.path("table.csv")).unwrap();
+    let lines: Vec<&str> = csv.lines().collect();
+    assert_eq!(lines.len(), 2, "header and an empty mean row: {csv}");
+    assert_eq!(lines[1], "mean,,,,,,,,,,");
+}
