@@ -171,7 +171,8 @@ pub enum Command {
         #[command(subcommand)]
         command: BenchCommand,
     },
-    /// Evaluations that need no AI service.
+    /// Evaluations: `eval run WF` scores a finished synthetic run, `eval
+    /// recover` fits known materials back on a mesh.
     Eval {
         #[command(subcommand)]
         command: EvalCommand,
@@ -229,6 +230,23 @@ pub enum MaterialsCommand {
 
 #[derive(Debug, Subcommand)]
 pub enum EvalCommand {
+    /// Score the latest run of a workflow with synthetic references against
+    /// their hidden ground truth, per item and part: agent category (top-1,
+    /// top-3), matched material, fit PSNR, relit PSNR in held-out views under
+    /// held-out light; prints a table and writes a CSV.
+    Run {
+        #[command(flatten)]
+        workflow: WorkflowArgs,
+        /// Where to write the CSV (default `<out>/eval.csv`).
+        #[arg(long, value_name = "FILE")]
+        csv: Option<PathBuf>,
+        /// Side of the relit images in pixels.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().resolution)]
+        resolution: u32,
+        /// Rays per pixel of the relit images.
+        #[arg(long, default_value_t = crate::eval::table::RelitOptions::default().samples)]
+        samples: u32,
+    },
     /// Render known library materials (perturbed) on a mesh with the fit's
     /// renderer, fit them back from the library's, and report masked PSNR in
     /// the fitted views and in held-out views under held-out light.
@@ -989,12 +1007,65 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
     }
 }
 
+fn cmd_eval_run(
+    args: &WorkflowArgs,
+    csv: Option<&std::path::Path>,
+    resolution: u32,
+    samples: u32,
+) -> i32 {
+    use crate::eval::table;
+    let workflow = match load(args) {
+        Ok(wf) => wf,
+        Err(code) => return code,
+    };
+    if !(1..=4096).contains(&resolution) || !(1..=1024).contains(&samples) {
+        eprintln!("error: `--resolution` must be in [1, 4096] and `--samples` in [1, 1024]");
+        return EXIT_INVALID;
+    }
+    let options = table::RelitOptions {
+        resolution,
+        samples,
+        ..Default::default()
+    };
+    let result = match table::evaluate(&workflow, &options) {
+        Ok(result) => result,
+        Err(err) => {
+            eprintln!("error: {err}");
+            return match err {
+                table::EvalError::Session(_) => EXIT_INVALID,
+                _ => 1,
+            };
+        }
+    };
+    let _ = table::print_table(&result, &mut std::io::stdout().lock());
+    let path = csv.map_or_else(
+        || workflow.out_dir.join("eval.csv"),
+        std::path::Path::to_path_buf,
+    );
+    match table::write_csv(&result, &path) {
+        Ok(()) => {
+            println!("{}", path.display());
+            0
+        }
+        Err(err) => {
+            eprintln!("error: {err}");
+            1
+        }
+    }
+}
+
 fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
     let library = match library(dirs) {
         Ok(library) => library,
         Err(code) => return code,
     };
     match command {
+        EvalCommand::Run {
+            workflow,
+            csv,
+            resolution,
+            samples,
+        } => cmd_eval_run(&workflow, csv.as_deref(), resolution, samples),
         EvalCommand::Recover {
             mesh,
             parts_materials,
