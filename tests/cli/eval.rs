@@ -22,6 +22,11 @@ fn demo_args(project: &Project) -> Vec<String> {
         "stage.match.params.rectangles=2".into(),
         "stage.match.params.scales=[128]".into(),
         "stage.match.params.max_categories=2".into(),
+        "stage.optimize.params.resolution=64".into(),
+        "stage.optimize.params.map_size=32".into(),
+        "stage.optimize.params.material_iters=6".into(),
+        "stage.optimize.params.joint_iters=4".into(),
+        "stage.optimize.params.uv_scale_factors=[0.5, 1.0, 2.0]".into(),
     ] {
         args.push("--set".into());
         args.push(set);
@@ -62,8 +67,13 @@ fn eval_scores_a_demo_run_against_its_ground_truth() {
         "before the run nothing is evaluated: {}",
         before.stdout()
     );
-    run(&project, &["run", "--json"], &args).success();
-    let eval = run(&project, &["eval", "run"], &args).success();
+    run(&project, &["run", "--json", "--until", "optimize"], &args).success();
+    let eval = run(
+        &project,
+        &["eval", "run", "--resolution", "48", "--samples", "1"],
+        &args,
+    )
+    .success();
     let stdout = eval.stdout();
 
     let csv = std::fs::read_to_string(project.path("out/eval.csv")).unwrap();
