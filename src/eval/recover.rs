@@ -578,6 +578,11 @@ pub fn recover(
             };
         }
     }
+    let cameras = views
+        .selected
+        .iter()
+        .map(|&v| views.candidates[v].camera)
+        .collect();
     Ok(RecoverReport {
         parts: reports,
         views: views.selected,
@@ -589,11 +594,7 @@ pub fn recover(
         true_lights,
         fitted_lights: result.radiance,
         timings: result.timings,
-        cameras: views
-            .selected
-            .iter()
-            .map(|&v| views.candidates[v].camera)
-            .collect(),
+        cameras,
         true_maps,
         images,
     })
