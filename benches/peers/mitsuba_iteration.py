@@ -5,8 +5,9 @@ Mitsuba 3 on the same scene (not a test).
 The scene comes from `texpro-flow bench optimize --mesh M --export DIR`:
 `DIR/scene.json` gives the cameras, the adaptive room (floor and four grey
 diffuse walls), the five area lights with their radiances, and per part an
-OBJ (UVs already scaled) and the maps of its material. Each part gets a
-textured principled BSDF (base colour, roughness, metallic bitmaps under a
+OBJ (UVs already scaled) and the maps of its material (the walls are left
+out when the cameras stand outside the room, see `build_scene`). Each part
+gets a textured principled BSDF (base colour, roughness, metallic bitmaps under a
 normal map); the room is two-sided diffuse; the integrator is `prb` with
 `max_depth = 3` (light -> wall -> object -> camera: the two bounces the
 texpro-flow renderer has).
@@ -38,18 +39,13 @@ def look_at(mi, eye, target, up):
 def rectangle(mi, centre, edge_u, edge_v):
     """Mitsuba's rectangle is [-1, 1]^2 in z = 0 facing +z: map it onto
     centre + a edge_u + b edge_v, a, b in [-1/2, 1/2], facing edge_u x edge_v."""
-    import numpy as np
-
-    u = np.array(edge_u, dtype=float)
-    v = np.array(edge_v, dtype=float)
-    n = np.cross(u, v)
-    n = n / max(np.linalg.norm(n), 1e-12)
-    m = np.eye(4)
-    m[:3, 0] = u / 2
-    m[:3, 1] = v / 2
-    m[:3, 2] = n
-    m[:3, 3] = centre
-    return mi.ScalarTransform4f(m.tolist())
+    u, v = [float(x) for x in edge_u], [float(x) for x in edge_v]
+    n = [u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]]
+    length = max(sum(x * x for x in n) ** 0.5, 1e-12)
+    n = [x / length for x in n]
+    rows = [[u[i] / 2, v[i] / 2, n[i], float(centre[i])] for i in range(3)]
+    rows.append([0.0, 0.0, 0.0, 1.0])
+    return mi.ScalarTransform4f(rows)
 
 
 def room_walls(room):
@@ -84,7 +80,16 @@ def build_scene(mi, root, doc, spp):
             },
         }
     grey = doc["room"]["albedo"]
-    for k, (c, u, v) in enumerate(room_walls(doc["room"])):
+    # The texpro-flow renderer's cameras stand outside the room and see
+    # through its walls (the room only lights the object); Mitsuba's would
+    # see the walls' backs, so the walls are left out when a camera is
+    # outside the room (the floor and the five lights stay).
+    lo, hi = doc["room"]["min"], doc["room"]["max"]
+    inside = all(all(lo[i] <= c["eye"][i] <= hi[i] for i in range(3)) for c in doc["cameras"])
+    walls = room_walls(doc["room"])
+    if not inside:
+        walls = walls[:1]
+    for k, (c, u, v) in enumerate(walls):
         scene[f"room_{k}"] = {
             "type": "rectangle",
             "to_world": rectangle(mi, c, u, v),
@@ -106,6 +111,7 @@ def build_scene(mi, root, doc, spp):
                 "raw": raw,
                 "filter_type": "bilinear",
                 "wrap_mode": "repeat",
+                "format": "variant",
             }
 
         scene[f"part_{k}"] = {
@@ -171,7 +177,7 @@ def main():
             img = mi.render(scene, params, sensor=s, spp=args.spp, seed=step * 97 + i)
             loss = dr.mean(dr.abs(img - refs[i]), axis=None)
             dr.backward(loss)
-            total += float(loss.array[0]) if hasattr(loss, "array") else float(loss)
+            total += float(loss.array[0])
         opt.step()
         for k in keys:
             if k.endswith(".data"):
@@ -191,7 +197,7 @@ def main():
         f"  per gradient step: median {statistics.median(rest):.0f} ms over {len(rest)} steps "
         f"({', '.join(f'{t:.0f}' for t in rest)} ms)"
     )
-    print(f"  loss {losses[0]:.4f} -> {losses[-1]:.4f}; threads {dr.thread_count() if hasattr(dr, 'thread_count') else '?'}")
+    print(f"  loss {losses[0]:.3e} -> {losses[-1]:.3e}; threads {dr.thread_count() if hasattr(dr, 'thread_count') else '?'}")
     return 0
 
 
