@@ -166,13 +166,13 @@ pub enum Command {
         #[command(subcommand)]
         command: MaterialsCommand,
     },
-    /// Benchmarks (not tests): `bench materials`, `bench raycast`.
+    /// Benchmarks (not tests): `bench materials`, `bench raycast`, `bench optimize`.
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
     },
-    /// Evaluations: `eval run WF` scores a finished synthetic run, `eval
-    /// recover` fits known materials back on a mesh.
+    /// Evaluations of the method: `eval run WF` scores a finished run,
+    /// `eval recover` fits known materials back (no AI service).
     Eval {
         #[command(subcommand)]
         command: EvalCommand,
@@ -288,6 +288,26 @@ pub enum BenchCommand {
         views: u32,
         #[arg(long, default_value_t = 512)]
         size: u32,
+        #[arg(long, value_name = "DIR")]
+        export: Option<PathBuf>,
+    },
+    /// Time of one Adam iteration of the material fit (2 views at 512^2 by
+    /// default) and of a whole default fit; `--export` writes the scene for
+    /// the Mitsuba peer (`benches/peers/mitsuba_iteration.py`).
+    Optimize {
+        #[arg(long, value_name = "PATH")]
+        mesh: PathBuf,
+        #[arg(long, default_value_t = 2)]
+        views: usize,
+        #[arg(long, default_value_t = 512)]
+        size: u32,
+        #[arg(long, default_value_t = 10)]
+        iterations: usize,
+        #[arg(long, default_value_t = 3)]
+        repeats: usize,
+        /// Skip the whole default fit.
+        #[arg(long)]
+        no_full_fit: bool,
         #[arg(long, value_name = "DIR")]
         export: Option<PathBuf>,
     },
@@ -991,6 +1011,53 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 }
             }
         }
+        BenchCommand::Optimize {
+            mesh,
+            views,
+            size,
+            iterations,
+            repeats,
+            no_full_fit,
+            export,
+        } => {
+            let library = match library(dirs) {
+                Ok(library) => library,
+                Err(code) => return code,
+            };
+            if views == 0 || !(16..=4096).contains(&size) || iterations < 2 {
+                eprintln!(
+                    "error: `--views` must be >= 1, `--size` in [16, 4096], `--iterations` >= 2"
+                );
+                return EXIT_INVALID;
+            }
+            let mesh = match crate::geometry::load(&mesh, &crate::geometry::LoadOptions::default())
+            {
+                Ok((mesh, _)) => mesh,
+                Err(err) => {
+                    eprintln!("error: `{}`: {err}", mesh.display());
+                    return EXIT_INVALID;
+                }
+            };
+            let options = crate::optim::bench::OptimizeBenchOptions {
+                views,
+                size,
+                iterations,
+                repeats,
+                full_fit: !no_full_fit,
+                export,
+            };
+            let extractor = crate::features::Builtin::new();
+            match crate::optim::bench::bench_optimize(&mesh, &library, &extractor, &options) {
+                Ok(report) => {
+                    print!("{report}");
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
         BenchCommand::Materials => {
             let library = match library(dirs) {
                 Ok(library) => library,
@@ -1004,6 +1071,66 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 }
             }
         }
+    }
+}
+
+fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
+    if let EvalCommand::Run {
+        workflow,
+        csv,
+        resolution,
+        samples,
+    } = command
+    {
+        return cmd_eval_run(&workflow, csv.as_deref(), resolution, samples);
+    }
+    let library = match library(dirs) {
+        Ok(library) => library,
+        Err(code) => return code,
+    };
+    match command {
+        EvalCommand::Recover {
+            mesh,
+            parts_materials,
+            csv,
+            out,
+            perturb,
+            start_from_other,
+            seed,
+        } => {
+            let mut assignments = Vec::new();
+            for pair in &parts_materials {
+                let Some((part, material)) = pair.split_once('=') else {
+                    eprintln!("error: `{pair}`: expected PART=MATERIAL");
+                    return EXIT_INVALID;
+                };
+                assignments.push((part.trim().to_string(), material.trim().to_string()));
+            }
+            let args = crate::eval::command::RecoverArgs {
+                meshes: mesh,
+                options: crate::eval::recover::RecoverOptions {
+                    assignments,
+                    perturb,
+                    start_from_other,
+                    seed,
+                    ..Default::default()
+                },
+                csv,
+                out,
+            };
+            match crate::eval::command::recover_command(
+                &args,
+                &library,
+                &mut std::io::stdout().lock(),
+            ) {
+                Ok(()) => 0,
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
+        EvalCommand::Run { .. } => EXIT_INVALID,
     }
 }
 
@@ -1050,62 +1177,6 @@ fn cmd_eval_run(
         Err(err) => {
             eprintln!("error: {err}");
             1
-        }
-    }
-}
-
-fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
-    let library = match library(dirs) {
-        Ok(library) => library,
-        Err(code) => return code,
-    };
-    match command {
-        EvalCommand::Run {
-            workflow,
-            csv,
-            resolution,
-            samples,
-        } => cmd_eval_run(&workflow, csv.as_deref(), resolution, samples),
-        EvalCommand::Recover {
-            mesh,
-            parts_materials,
-            csv,
-            out,
-            perturb,
-            start_from_other,
-            seed,
-        } => {
-            let mut assignments = Vec::new();
-            for pair in &parts_materials {
-                let Some((part, material)) = pair.split_once('=') else {
-                    eprintln!("error: `{pair}`: expected PART=MATERIAL");
-                    return EXIT_INVALID;
-                };
-                assignments.push((part.trim().to_string(), material.trim().to_string()));
-            }
-            let args = crate::eval::command::RecoverArgs {
-                meshes: mesh,
-                options: crate::eval::recover::RecoverOptions {
-                    assignments,
-                    perturb,
-                    start_from_other,
-                    seed,
-                    ..Default::default()
-                },
-                csv,
-                out,
-            };
-            match crate::eval::command::recover_command(
-                &args,
-                &library,
-                &mut std::io::stdout().lock(),
-            ) {
-                Ok(()) => 0,
-                Err(err) => {
-                    eprintln!("error: {err}");
-                    1
-                }
-            }
         }
     }
 }
