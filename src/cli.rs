@@ -1083,20 +1083,13 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
 }
 
 fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
-    if let EvalCommand::Run {
-        workflow,
-        csv,
-        resolution,
-        samples,
-    } = command
-    {
-        return cmd_eval_run(&workflow, csv.as_deref(), resolution, samples);
-    }
-    let library = match library(dirs) {
-        Ok(library) => library,
-        Err(code) => return code,
-    };
     match command {
+        EvalCommand::Run {
+            workflow,
+            csv,
+            resolution,
+            samples,
+        } => cmd_eval_run(&workflow, csv.as_deref(), resolution, samples),
         EvalCommand::Recover {
             mesh,
             parts_materials,
@@ -1106,6 +1099,10 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             start_from_other,
             seed,
         } => {
+            let library = match library(dirs) {
+                Ok(library) => library,
+                Err(code) => return code,
+            };
             let mut assignments = Vec::new();
             for pair in &parts_materials {
                 let Some((part, material)) = pair.split_once('=') else {
@@ -1138,7 +1135,6 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
                 }
             }
         }
-        EvalCommand::Run { .. } => EXIT_INVALID,
     }
 }
 
