@@ -399,7 +399,7 @@ pub fn run(cli: Cli) -> anyhow::Result<i32> {
         } => cmd_show(&workflow, item.as_deref(), &stage, json),
         Command::Graph { workflow } => match load(&workflow) {
             Ok(wf) => {
-                print!("{}", wf.to_dot());
+                crate::util::write_stdout(&wf.to_dot());
                 0
             }
             Err(code) => code,
@@ -561,7 +561,7 @@ fn cmd_plan(args: &WorkflowArgs, select: &SelectArgs, json: bool) -> i32 {
             "errors": errors,
             "problems": session.problems.iter().map(|p| serde_json::json!({"item": p.item, "error": p.message})).collect::<Vec<_>>(),
         });
-        println!("{value}");
+        out!("{value}");
     } else {
         let mut out = std::io::stdout().lock();
         for step in &steps {
@@ -596,26 +596,35 @@ fn cmd_status(args: &WorkflowArgs, json: bool) -> i32 {
     };
     let status = exec::plan::status(&workflow.cache_dir, &workflow.name);
     if json {
-        println!("{}", serde_json::to_string(&status).unwrap_or_default());
+        out!("{}", serde_json::to_string(&status).unwrap_or_default());
         return 0;
     }
-    println!(
+    out!(
         "workflow `{}`: {} run(s) recorded",
-        workflow.name, status.runs
+        workflow.name,
+        status.runs
     );
-    println!(
+    out!(
         "  {:16} {:>8} {:>8} {:>8} {:>8}",
-        "stage", "done", "running", "failed", "skipped"
+        "stage",
+        "done",
+        "running",
+        "failed",
+        "skipped"
     );
     for stage in &workflow.stages {
         let s = status.stages.get(&stage.name).cloned().unwrap_or_default();
-        println!(
+        out!(
             "  {:16} {:>8} {:>8} {:>8} {:>8}",
-            stage.name, s.done, s.running, s.failed, s.skipped
+            stage.name,
+            s.done,
+            s.running,
+            s.failed,
+            s.skipped
         );
     }
     if !status.usage.is_empty() {
-        println!(
+        out!(
             "paid calls: {} ({} prompt + {} completion tokens, ${:.4})",
             status.usage.calls,
             status.usage.prompt_tokens,
@@ -624,7 +633,7 @@ fn cmd_status(args: &WorkflowArgs, json: bool) -> i32 {
         );
     }
     for failure in &status.failures {
-        println!(
+        out!(
             "failed: `{}` / `{}`: {}",
             failure.item,
             failure.stage,
@@ -659,22 +668,23 @@ fn cmd_explain(args: &WorkflowArgs, item: Option<&str>, stage: &str) -> i32 {
         Err(code) => return code,
     };
     let Some(description) = &step.description else {
-        println!(
+        out!(
             "stage `{stage}` of item `{}`: key unknown ({}): an upstream stage must run first",
-            step.item, step.reason
+            step.item,
+            step.reason
         );
         return 0;
     };
-    println!("stage `{stage}` of item `{}`", step.item);
-    println!("key {}", step.key.as_deref().unwrap_or("?"));
+    out!("stage `{stage}` of item `{}`", step.item);
+    out!("key {}", step.key.as_deref().unwrap_or("?"));
     let value = serde_json::to_value(description).unwrap_or_default();
     if let serde_json::Value::Object(fields) = &value {
         for (name, field) in fields {
-            println!("  {name}: {field}");
+            out!("  {name}: {field}");
         }
     }
     if step.state == "cached" {
-        println!("cached: nothing changed since the entry was written");
+        out!("cached: nothing changed since the entry was written");
     } else {
         let store = match crate::cache::Store::open(&workflow.cache_dir) {
             Ok(store) => store,
@@ -686,12 +696,12 @@ fn cmd_explain(args: &WorkflowArgs, item: Option<&str>, stage: &str) -> i32 {
         let refs = store.read_refs(&workflow.name, item.unwrap_or(".run"));
         match refs.get(stage).and_then(|key| store.read_entry(key)) {
             Some(previous) => {
-                println!("changed since the cached entry {}:", previous.key.short());
+                out!("changed since the cached entry {}:", previous.key.short());
                 for change in exec::plan::diff_descriptions(&previous.description, description) {
-                    println!("  {change}");
+                    out!("  {change}");
                 }
             }
-            None => println!("not cached: {}", step.reason),
+            None => out!("not cached: {}", step.reason),
         }
     }
     0
@@ -729,13 +739,13 @@ fn cmd_show(args: &WorkflowArgs, item: Option<&str>, stage: &str, json: bool) ->
         }
     }
     if json {
-        println!(
+        out!(
             "{}",
             serde_json::json!({ "outputs": outputs, "key": entry.key })
         );
     } else {
         for (name, path) in &outputs {
-            println!("{name}\t{}", path.as_str().unwrap_or(""));
+            out!("{name}\t{}", path.as_str().unwrap_or(""));
         }
     }
     0
@@ -745,7 +755,7 @@ fn cmd_stages(json: bool, markdown: bool) -> i32 {
     let registry = crate::stages::registry();
     if json {
         let kinds: Vec<serde_json::Value> = registry.kinds().map(kind_json).collect();
-        println!(
+        out!(
             "{}",
             serde_json::to_string_pretty(&kinds).unwrap_or_default()
         );
@@ -868,15 +878,15 @@ fn cmd_verify(args: &WorkflowArgs) -> i32 {
     };
     let report = store.verify();
     for path in &report.corrupt_blobs {
-        println!("corrupt blob: {}", path.display());
+        out!("corrupt blob: {}", path.display());
     }
     for (key, stage, item, reason) in &report.bad_entries {
-        println!(
+        out!(
             "bad entry {}: stage `{stage}` of item `{item}`: {reason}",
             &key[..key.len().min(12)]
         );
     }
-    println!(
+    out!(
         "verified {} blobs and {} entries: {}",
         report.blobs,
         report.entries,
@@ -913,12 +923,15 @@ fn cmd_gc(args: &WorkflowArgs, max_size: Option<&str>) -> i32 {
         }
     };
     let report = store.gc(cap);
-    println!(
+    out!(
         "removed {} entries and {} blobs ({} bytes); {} bytes kept",
-        report.entries_removed, report.blobs_removed, report.bytes_freed, report.bytes_kept
+        report.entries_removed,
+        report.blobs_removed,
+        report.bytes_freed,
+        report.bytes_kept
     );
     if report.over_cap_by > 0 {
-        println!(
+        out!(
             "still {} bytes over the cap: the rest is needed by the latest runs",
             report.over_cap_by
         );
@@ -982,6 +995,9 @@ fn cmd_materials(dirs: &[PathBuf], command: MaterialsCommand) -> i32 {
     };
     match result {
         Ok(()) => 0,
+        Err(commands::CommandError::Io(err)) if err.kind() == std::io::ErrorKind::BrokenPipe => {
+            crate::util::stdout_failed(&err)
+        }
         Err(err) => {
             eprintln!("error: {err}");
             match err {
@@ -1006,7 +1022,7 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
             options.export = export;
             match crate::geometry::bench::raycast(&options) {
                 Ok(report) => {
-                    println!("{report}");
+                    out!("{report}");
                     0
                 }
                 Err(err) => {
@@ -1053,7 +1069,7 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
             let extractor = crate::features::Builtin::new();
             match crate::optim::bench::bench_optimize(&mesh, &library, &extractor, &options) {
                 Ok(report) => {
-                    print!("{report}");
+                    crate::util::write_stdout(&report.to_string());
                     0
                 }
                 Err(err) => {
@@ -1175,7 +1191,7 @@ fn cmd_eval_run(
     );
     match table::write_csv(&result, &path) {
         Ok(()) => {
-            println!("{}", path.display());
+            out!("{}", path.display());
             0
         }
         Err(err) => {
@@ -1192,7 +1208,7 @@ fn cmd_report(args: &WorkflowArgs, out: Option<&std::path::Path>) -> i32 {
     };
     match crate::report::write(&workflow, out) {
         Ok(summary) => {
-            println!(
+            out!(
                 "{} ({} items, {} images)",
                 summary.index.display(),
                 summary.items,

@@ -15,6 +15,19 @@
 //! large models are reached through the adapters of [`services`], which also
 //! hold the labelled offline backends.
 
+/// `println!` for what the commands print on stdout. A closed stdout (as in
+/// `texpro-flow show .. | head -1`) ends the process quietly with the status a
+/// shell gives a process killed by `SIGPIPE`, as Unix tools do, instead of
+/// panicking; any other write error is reported and exits 1.
+macro_rules! out {
+    ($($arg:tt)*) => {{
+        use std::io::Write as _;
+        if let Err(err) = writeln!(std::io::stdout().lock(), $($arg)*) {
+            $crate::util::stdout_failed(&err);
+        }
+    }};
+}
+
 pub mod agent;
 pub mod cache;
 pub mod cli;

@@ -481,31 +481,31 @@ pub fn cli(workflow: &Workflow, mut request: ArrayRequest, submit_now: bool, jso
             "report_job": submitted.as_ref().map(|s| &s.report_job),
             "report": submitted.as_ref().map(|s| &s.report),
         });
-        println!("{value}");
+        out!("{value}");
         return 0;
     }
-    println!("{}", scripts.array.display());
-    println!(
+    out!("{}", scripts.array.display());
+    out!(
         "  array of {} tasks (task I runs shard I/{}); logs in {}",
         request.tasks,
         request.tasks,
         scripts.logs.display()
     );
-    println!(
+    out!(
         "{}\n  `{REPORT_SUBCOMMAND}` after the array",
         scripts.report.display()
     );
     match submitted {
         Some(s) => {
-            println!("submitted array job {}", s.array_job);
-            println!(
+            out!("submitted array job {}", s.array_job);
+            out!(
                 "submitted report job {} (after {}): {}",
                 s.report_job,
                 s.array_job,
                 s.report.display()
             );
         }
-        None => println!(
+        None => out!(
             "submit with --submit, or:\n  id=$(sbatch --parsable {}) && id=${{id%%;*}} && sbatch --dependency=afterany:$id {} $id",
             shell_quote(&scripts.array.to_string_lossy()),
             shell_quote(&scripts.report.to_string_lossy())

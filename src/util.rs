@@ -120,6 +120,29 @@ pub fn absolute(path: &std::path::Path) -> std::path::PathBuf {
     out
 }
 
+/// Writes `text` to stdout as it is (no newline added), like `out!`.
+pub fn write_stdout(text: &str) {
+    use std::io::Write as _;
+    let mut stdout = std::io::stdout().lock();
+    if let Err(err) = stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        stdout_failed(&err);
+    }
+}
+
+/// What `out!` does when stdout cannot be written: a closed pipe ends the
+/// process with status 141 (128 + `SIGPIPE`) and no message; anything else
+/// says what failed and exits 1.
+pub fn stdout_failed(err: &std::io::Error) -> ! {
+    if err.kind() == std::io::ErrorKind::BrokenPipe {
+        std::process::exit(141);
+    }
+    eprintln!("error: cannot write to stdout: {err}");
+    std::process::exit(1);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -30,8 +30,10 @@
 //!   `{"parts": [{"name", "material", "category", "graph", "uv_scale",
 //!   "fit_psnr", "view"}], "lights": [{"name", "rgb", "centre", "edge_u",
 //!   "edge_v"}], "loss_curve": {"total", "resized", "pixel", "stat", "gram"},
-//!   "best_iteration", "resolution", "map_size"}` (no timings: the output
-//!   is the same on every run). `graph` is the
+//!   "best_iteration", "resolution", "map_size", "services": {"references":
+//!   {"backend", "synthetic", "note"}}}` (no timings: the output is the same
+//!   on every run; `services` says which backend made the references, so an
+//!   offline fit stays labelled down to the export). `graph` is the
 //!   part's file under `graphs/`; `uv_scale` is tiles of the material per UV
 //!   unit (the unit tile is sampled at image column `u k N` and row
 //!   `(1 - v k) N`, v up: glTF UVs `(u k, 1 - v k)`); `fit_psnr` is the masked
@@ -243,7 +245,7 @@ impl StageKind for MaterialsOptimize {
     type Params = MaterialsOptimizeParams;
 
     const KIND: &'static str = "materials.optimize";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); Adam, stage 1 materials only, stage 2 materials and lights; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
@@ -552,6 +554,7 @@ impl StageKind for MaterialsOptimize {
         let doc = json!({
             "parts": parts_json,
             "lights": lights,
+            "services": { "references": references_source(&refs_dir) },
             "loss_curve": result.curve,
             "best_iteration": result.best_iteration,
             "resolution": params.resolution,
@@ -574,6 +577,26 @@ impl StageKind for MaterialsOptimize {
         ctx.note("fit_psnr", serde_json::to_value(psnr).unwrap_or_default());
         Ok(())
     }
+}
+
+/// Which backend made the references the fit was made to, as their index
+/// (`references.json`) says: `{"backend", "synthetic", "note"}`. Carried into
+/// `fitted.json` and from there into the export's `provenance.json`, so a model
+/// fitted to offline synthetic references is labelled as such wherever it goes.
+fn references_source(refs_dir: &Path) -> serde_json::Value {
+    let index = std::fs::read(refs_dir.join(crate::stages::references_generate::INDEX))
+        .ok()
+        .and_then(|bytes| serde_json::from_slice::<serde_json::Value>(&bytes).ok());
+    let Some(index) = index else {
+        return json!({ "backend": "unknown" });
+    };
+    let mut source = serde_json::Map::new();
+    for key in ["backend", "synthetic", "note"] {
+        if let Some(value) = index.get(key) {
+            source.insert(key.into(), value.clone());
+        }
+    }
+    serde_json::Value::Object(source)
 }
 
 #[cfg(test)]

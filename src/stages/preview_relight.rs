@@ -157,7 +157,7 @@ fn cameras(
 impl StageKind for PreviewRelight {
     type Params = PreviewRelightParams;
     const KIND: &'static str = "preview.relight";
-    const VERSION: u32 = 1;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Renders the fitted model under lighting the fit never saw (section 4.4): each environment (built-in `sky`, `indoor`, `night`, or an `.hdr` file), then a point light to the north-east and to the south-east over the first environment, from three views (the selected views, or orbit views), with BVH shadows and the exemplar's GGX. Output `relight`: `relight/<setup>_view<k>.png`, `relight/contact_sheet.png`, `relight/index.json`, published to `out/<item>/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {

@@ -112,8 +112,11 @@ fn validator_package() -> Option<PathBuf> {
         .find(|p| p.join("package.json").is_file())
 }
 
-#[test]
-fn the_khronos_validator_finds_no_errors() {
+/// Validates `files` (glTF or GLB) with the Khronos validator and returns one
+/// report per file (`{"file", "errors", "warnings", ...}`), or `None` when node
+/// or the validator package is missing and `TEXPRO_REQUIRE_GLTF_VALIDATOR` is
+/// not set (the caller's test is then skipped, loudly).
+pub fn validate_gltf(test: &str, files: &[PathBuf]) -> Option<Vec<serde_json::Value>> {
     let required = std::env::var_os("TEXPRO_REQUIRE_GLTF_VALIDATOR").is_some();
     let node = Command::new("node").arg("--version").output();
     let package = validator_package();
@@ -123,21 +126,17 @@ fn the_khronos_validator_finds_no_errors() {
             "TEXPRO_REQUIRE_GLTF_VALIDATOR is set but node or the gltf-validator package is missing"
         );
         eprintln!(
-            "\n!!! SKIPPED the_khronos_validator_finds_no_errors: node or the gltf-validator package is missing.\n\
+            "\n!!! SKIPPED {test}: node or the gltf-validator package is missing.\n\
              !!! Install it with `npm install --prefix target/gltf-validator gltf-validator` (as .ci/run does).\n"
         );
-        return;
+        return None;
     };
     assert!(node.status.success(), "`node --version` failed");
-    let dir = tempfile::tempdir().unwrap();
-    export_table(dir.path(), 32);
-    let out = dir.path().join("out");
     let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/cli/gltf_validate.mjs");
     let result = Command::new("node")
         .arg(&script)
         .arg(&package)
-        .arg(out.join("model.gltf"))
-        .arg(out.join("model.glb"))
+        .args(files)
         .output()
         .unwrap();
     let stdout = String::from_utf8_lossy(&result.stdout);
@@ -147,16 +146,27 @@ fn the_khronos_validator_finds_no_errors() {
         .collect();
     assert_eq!(
         reports.len(),
-        2,
+        files.len(),
         "stdout:\n{stdout}\nstderr:\n{}",
         String::from_utf8_lossy(&result.stderr)
     );
+    Some(reports)
+}
+
+#[test]
+fn the_khronos_validator_finds_no_errors() {
+    let dir = tempfile::tempdir().unwrap();
+    export_table(dir.path(), 32);
+    let out = dir.path().join("out");
+    let files = [out.join("model.gltf"), out.join("model.glb")];
+    let Some(reports) = validate_gltf("the_khronos_validator_finds_no_errors", &files) else {
+        return;
+    };
     for r in &reports {
         eprintln!("{r}");
         assert_eq!(r["errors"], 0, "{r:#}");
         assert_eq!(r["warnings"], 0, "{r:#}");
     }
-    assert!(result.status.success());
 }
 
 /// Copies a folder's files (one level of subfolders) into `dest`.

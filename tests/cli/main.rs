@@ -5,6 +5,7 @@ mod bad_inputs;
 mod concurrency;
 mod corpus;
 mod datasets;
+mod demo;
 mod determinism;
 mod disk;
 mod eval;

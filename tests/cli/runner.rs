@@ -531,3 +531,21 @@ fn ctrl_c_stops_cleanly_and_the_rerun_completes() {
     let rerun = project.run(&["run", "wf.toml", "--json"]).success();
     assert_eq!(rerun.counts(), (6, 0, 0, 0));
 }
+
+/// A reader that closes the pipe early (`texpro-flow stages --json | head -1`) ends
+/// the command quietly with the `SIGPIPE` status, not with a panic, both where
+/// the CLI prints lines itself and where a command writes to a stream.
+#[test]
+fn a_closed_stdout_ends_the_command_without_a_panic() {
+    let project = Project::new();
+    for command in [&["stages", "--json"][..], &["materials", "list"]] {
+        // A pipe whose reader is gone before the command starts: every write fails.
+        let (reader, writer) = std::io::pipe().unwrap();
+        drop(reader);
+        let output = project.command(command).stdout(writer).output().unwrap();
+        let stderr = String::from_utf8_lossy(&output.stderr);
+        assert!(!stderr.contains("panicked"), "{command:?}: {stderr}");
+        assert_eq!(output.status.code(), Some(141), "{command:?}: {stderr}");
+        assert!(stderr.is_empty(), "{command:?}: {stderr}");
+    }
+}

@@ -51,9 +51,7 @@ pub fn eval(n: Vec3, v: Vec3, l: Vec3, s: &Surface) -> Vec3 {
     let nh = n.dot(h).max(0.0);
     let vh = v.dot(h).max(0.0);
     let alpha = s.alpha();
-    let a2 = alpha * alpha;
-    let den = nh * nh * (a2 - 1.0) + 1.0;
-    let d = a2 / (PI * den * den);
+    let d = ggx_d(nh, alpha);
     let k = alpha * 0.5;
     let g1 = |x: f32| x / (x * (1.0 - k) + k);
     let g = g1(nl) * g1(nv);
@@ -82,10 +80,13 @@ pub fn pdf(n: Vec3, v: Vec3, l: Vec3, s: &Surface) -> f32 {
     (1.0 - p_spec) * nl / PI + p_spec * spec
 }
 
-/// Trowbridge-Reitz normal distribution.
+/// Trowbridge-Reitz normal distribution. The denominator
+/// `(n.h)^2 (alpha^2 - 1) + 1` is summed as `(n.h)^2 alpha^2 + (1 - n.h)(1 + n.h)`:
+/// for the smallest alpha, `alpha^2 - 1` rounds to `-1` in `f32`, and a
+/// sampled mirror direction (`n.h = 1`) would divide by zero.
 fn ggx_d(nh: f32, alpha: f32) -> f32 {
     let a2 = alpha * alpha;
-    let den = nh * nh * (a2 - 1.0) + 1.0;
+    let den = nh * nh * a2 + (1.0 - nh) * (1.0 + nh);
     a2 / (PI * den * den)
 }
 
@@ -140,6 +141,30 @@ mod tests {
         let r = (1.0 - z * z).max(0.0).sqrt();
         let phi = 2.0 * PI * rng.next_f32();
         Vec3::new(r * phi.cos(), r * phi.sin(), z)
+    }
+
+    #[test]
+    fn a_mirror_smooth_surface_stays_finite_in_its_mirror_direction() {
+        // Roughness 0 (a fit can reach it) and the sampled mirror direction,
+        // where `n.h = 1` exactly: the BRDF and the density must be finite.
+        let n = Vec3::Z;
+        let v = Vec3::new(0.3, 0.0, 1.0).normalize();
+        let mirror = Vec3::new(-v.x, -v.y, v.z);
+        for metallic in [0.0, 1.0] {
+            let s = Surface {
+                albedo: Vec3::splat(0.9),
+                roughness: 0.0,
+                metallic,
+            };
+            let l = sample(n, v, &s, [0.0, 0.5, 0.25]).unwrap();
+            assert!((l - mirror).length() < 1e-5, "{l} vs {mirror}");
+            for l in [l, mirror] {
+                let f = eval(n, v, l, &s);
+                let p = pdf(n, v, l, &s);
+                assert!(f.is_finite() && p.is_finite() && p > 0.0, "{f} {p}");
+                assert!((f / p).is_finite());
+            }
+        }
     }
 
     #[test]

@@ -58,12 +58,14 @@ pub struct Environment {
     texels: Vec<Vec3>,
     /// Radians about +Y.
     rotation: f32,
-    /// `height + 1` entries, from 0 to 1.
-    row_cdf: Vec<f32>,
-    /// Per row, `width + 1` entries from 0 to 1.
-    col_cdf: Vec<f32>,
-    /// Probability of each texel.
+    /// `rotation.sin_cos()`, kept: every sample turns a direction.
+    rotation_sin_cos: (f32, f32),
+    /// Probability of each texel (empty when the map is dark).
     prob: Vec<f32>,
+    /// Walker's alias table over the texels, for O(1) sampling: texel `k`
+    /// keeps a draw that lands in it with probability `.0`, and hands the
+    /// rest to texel `.1` (one entry, so a draw costs one memory access).
+    alias: Vec<(f32, u32)>,
 }
 
 impl Environment {
@@ -76,9 +78,9 @@ impl Environment {
             height,
             texels,
             rotation: 0.0,
-            row_cdf: Vec::new(),
-            col_cdf: Vec::new(),
+            rotation_sin_cos: (0.0, 1.0),
             prob: Vec::new(),
+            alias: Vec::new(),
         };
         env.build_tables();
         env
@@ -148,6 +150,7 @@ impl Environment {
     /// The same map turned by `degrees` about +Y (counter-clockwise seen from above).
     pub fn rotated(mut self, degrees: f32) -> Self {
         self.rotation = degrees.to_radians();
+        self.rotation_sin_cos = self.rotation.sin_cos();
         self
     }
 
@@ -201,46 +204,26 @@ impl Environment {
             }
         }
         let total: f64 = weights.iter().sum();
-        self.prob = vec![0.0; w * h];
-        self.col_cdf = vec![0.0; h * (w + 1)];
-        self.row_cdf = vec![0.0; h + 1];
-        if total <= 0.0 {
+        if total <= 0.0 || !total.is_finite() {
             return;
         }
-        let mut acc_rows = 0.0f64;
-        for j in 0..h {
-            let row = &weights[j * w..(j + 1) * w];
-            let row_sum: f64 = row.iter().sum();
-            let cdf = &mut self.col_cdf[j * (w + 1)..(j + 1) * (w + 1)];
-            let mut acc = 0.0f64;
-            for (i, &x) in row.iter().enumerate() {
-                acc += x;
-                cdf[i + 1] = if row_sum > 0.0 {
-                    (acc / row_sum) as f32
-                } else {
-                    (i + 1) as f32 / w as f32
-                };
-                self.prob[j * w + i] = (x / total) as f32;
-            }
-            cdf[w] = 1.0;
-            acc_rows += row_sum;
-            self.row_cdf[j + 1] = (acc_rows / total) as f32;
-        }
-        self.row_cdf[h] = 1.0;
+        self.prob = weights.iter().map(|&x| (x / total) as f32).collect();
+        let (keep, alias) = alias_table(&weights, total);
+        self.alias = keep.into_iter().zip(alias).collect();
     }
 
     /// Whether the map has any light to sample.
     pub fn is_dark(&self) -> bool {
-        self.row_cdf.last().is_none_or(|&c| c <= 0.0)
+        self.prob.is_empty()
     }
 
     fn to_local(&self, d: Vec3) -> Vec3 {
-        let (s, c) = self.rotation.sin_cos();
+        let (s, c) = self.rotation_sin_cos;
         Vec3::new(c * d.x - s * d.z, d.y, s * d.x + c * d.z)
     }
 
     fn to_world(&self, d: Vec3) -> Vec3 {
-        let (s, c) = self.rotation.sin_cos();
+        let (s, c) = self.rotation_sin_cos;
         Vec3::new(c * d.x + s * d.z, d.y, -s * d.x + c * d.z)
     }
 
@@ -263,24 +246,37 @@ impl Environment {
     /// The solid-angle density with which [`Environment::sample`] returns `d`.
     pub fn pdf(&self, d: Vec3) -> f32 {
         let (i, j, sin) = self.texel_of(d);
-        if sin < 1e-6 {
+        if sin < 1e-6 || self.is_dark() {
             return 0.0;
         }
         self.prob[j * self.width + i] * (self.width * self.height) as f32 / (2.0 * PI * PI * sin)
     }
 
-    /// Draws a direction from two uniform numbers in `[0, 1)`; `None` when
+    /// Draws a direction from three uniform numbers in `[0, 1)`; `None` when
     /// the map is dark or the sample lands on a pole.
-    pub fn sample(&self, u1: f32, u2: f32) -> Option<EnvSample> {
+    pub fn sample(&self, u: [f32; 3]) -> Option<EnvSample> {
         if self.is_dark() {
             return None;
         }
-        let (j, dv) = pick(&self.row_cdf, u1);
         let w = self.width;
-        let (i, du) = pick(&self.col_cdf[j * (w + 1)..(j + 1) * (w + 1)], u2);
-        let u = (i as f32 + du) / w as f32;
-        let v = (j as f32 + dv) / self.height as f32;
-        let local = direction_of(u, v);
+        let n = self.alias.len();
+        // `u[0]` picks the table slot; `u[1]` keeps it or takes its alias
+        // and, rescaled, places the draw across the texel; `u[2]` down it.
+        let slot = ((u[0] * n as f32) as usize).min(n - 1);
+        let f = u[1].clamp(0.0, 1.0);
+        let (keep, alias) = self.alias[slot];
+        let (texel, du) = if f < keep {
+            (slot, f / keep)
+        } else {
+            (
+                alias as usize,
+                (f - keep) / (1.0 - keep).max(f32::MIN_POSITIVE),
+            )
+        };
+        let (i, j) = (texel % w, texel / w);
+        let map_v = (j as f32 + u[2].clamp(0.0, 0.999_999)) / self.height as f32;
+        let map_u = (i as f32 + du.clamp(0.0, 0.999_999)) / w as f32;
+        let local = direction_of(map_u, map_v);
         let sin = (1.0 - local.y * local.y).max(0.0).sqrt();
         let p = self.prob[j * w + i];
         if sin < 1e-6 || p <= 0.0 {
@@ -294,18 +290,30 @@ impl Environment {
     }
 }
 
-/// The bin of a CDF (`n + 1` entries) that `x` falls in, and where inside it.
-fn pick(cdf: &[f32], x: f32) -> (usize, f32) {
-    let n = cdf.len() - 1;
-    // The first entry greater than x closes the bin.
-    let k = cdf.partition_point(|&c| c <= x).clamp(1, n) - 1;
-    let width = cdf[k + 1] - cdf[k];
-    let t = if width > 0.0 {
-        ((x - cdf[k]) / width).clamp(0.0, 0.999_999)
-    } else {
-        0.5
-    };
-    (k, t)
+/// Walker's alias table (Vose's construction) for the distribution
+/// `weights / total`: per slot, the probability of keeping it and the slot
+/// that takes the rest.
+fn alias_table(weights: &[f64], total: f64) -> (Vec<f32>, Vec<u32>) {
+    let n = weights.len();
+    let mut scaled: Vec<f64> = weights.iter().map(|&x| x * n as f64 / total).collect();
+    let mut keep = vec![1.0f32; n];
+    let mut alias: Vec<u32> = (0..n as u32).collect();
+    let (mut small, mut large): (Vec<usize>, Vec<usize>) = (0..n).partition(|&k| scaled[k] < 1.0);
+    while let (Some(&s), Some(&l)) = (small.last(), large.last()) {
+        small.pop();
+        keep[s] = scaled[s] as f32;
+        alias[s] = l as u32;
+        scaled[l] -= 1.0 - scaled[s];
+        if scaled[l] < 1.0 {
+            large.pop();
+            small.push(l);
+        }
+    }
+    // What is left holds (up to rounding) exactly one slot's worth each.
+    for k in small.into_iter().chain(large) {
+        keep[k] = 1.0;
+    }
+    (keep, alias)
 }
 
 /// The local direction at map coordinates `(u, v)` in `[0, 1]^2`.
@@ -385,7 +393,9 @@ mod tests {
         let n = 20_000;
         let mut estimate = Vec3::ZERO;
         for _ in 0..n {
-            let s = env.sample(rng.next_f32(), rng.next_f32()).unwrap();
+            let s = env
+                .sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
+                .unwrap();
             assert!(
                 (env.pdf(s.direction) - s.pdf).abs() <= 1e-3 * s.pdf,
                 "pdf mismatch"
@@ -398,6 +408,28 @@ mod tests {
             (estimate - exact).abs().max_element() < 0.02 * exact.max_element(),
             "{estimate} vs {exact}"
         );
+    }
+
+    #[test]
+    fn the_alias_table_draws_each_slot_with_its_probability() {
+        let weights = [1.0, 0.0, 2.0, 3.0, 0.25, 4.0, 0.0, 9.75];
+        let total: f64 = weights.iter().sum();
+        let (keep, alias) = alias_table(&weights, total);
+        // Exact: each slot's own share plus what other slots hand it.
+        let n = weights.len();
+        let mut exact = vec![0.0f64; n];
+        for k in 0..n {
+            exact[k] += f64::from(keep[k]) / n as f64;
+            exact[alias[k] as usize] += f64::from(1.0 - keep[k]) / n as f64;
+        }
+        for (k, w) in weights.iter().enumerate() {
+            assert!(
+                (exact[k] - w / total).abs() < 1e-6,
+                "slot {k}: {} vs {}",
+                exact[k],
+                w / total
+            );
+        }
     }
 
     #[test]

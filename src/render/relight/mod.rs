@@ -275,9 +275,10 @@ pub fn masked_psnr(a: &RelitImage, b: &RelitImage, exposure: f32, mask: &[bool])
     })
 }
 
-/// Environment draws (of each kind) per floor hit: floor points are cheap
-/// to shade, and soft shadows on a plain floor show noise first.
-const FLOOR_ENV_SAMPLES: u32 = 2;
+/// Environment draws (of each kind) per floor hit. One is enough: the
+/// shadow catcher's ratio is box-filtered over the neighbouring pixels'
+/// floor rays ([`floor_shadows`]), hundreds of draws per pixel.
+const FLOOR_ENV_SAMPLES: u32 = 1;
 
 /// Power heuristic weight of a sample with density `a` against `b`.
 fn mis(a: f32, b: f32) -> f32 {
@@ -386,7 +387,7 @@ impl Scene<'_> {
         }
         if let Some(env) = lighting.environment.as_deref() {
             let scale = lighting.environment_scale;
-            if let Some(s) = env.sample(rng.next_f32(), rng.next_f32())
+            if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
                 && ng.dot(s.direction) > 0.0
             {
                 let f = brdf::eval(n, v, s.direction, &surface);
@@ -434,7 +435,7 @@ impl Scene<'_> {
             let scale = lighting.environment_scale / FLOOR_ENV_SAMPLES as f32;
             let cosine_pdf = |l: Vec3| l.y.max(0.0) / PI;
             for _ in 0..FLOOR_ENV_SAMPLES {
-                if let Some(s) = env.sample(rng.next_f32(), rng.next_f32())
+                if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
                     && s.direction.y > 0.0
                 {
                     let w = mis(s.pdf, cosine_pdf(s.direction));
