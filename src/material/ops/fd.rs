@@ -111,12 +111,16 @@ fn rel_err(a: f64, f: f64) -> f64 {
 fn check_once(
     spec: &'static OpSpec,
     rng: &mut Rng,
+    fixed: &[(usize, ParamValue)],
     enums: &[(usize, usize)],
     any_kind: Kind,
     params: bool,
     tol: f64,
 ) -> Vec<String> {
     let mut values = random_values(spec, rng);
+    for (i, v) in fixed {
+        values[*i] = v.clone();
+    }
     for &(i, c) in enums {
         values[i] = ParamValue::Enum(c);
     }
@@ -250,6 +254,18 @@ fn check_once(
 /// cell): their param gradient is zero almost everywhere, which differences
 /// across the jumps cannot confirm, so only input gradients are checked there.
 pub fn check_op(name: &str, allowed_misses: usize, constant: &[(usize, usize)], tol: f64) {
+    check_op_with(name, &[], allowed_misses, constant, tol);
+}
+
+/// [`check_op`] with some params fixed to given values (integers and enums
+/// otherwise keep their defaults), for settings the defaults do not reach.
+pub fn check_op_with(
+    name: &str,
+    fixed: &[(usize, ParamValue)],
+    allowed_misses: usize,
+    constant: &[(usize, usize)],
+    tol: f64,
+) {
     let spec = find(name).unwrap_or_else(|| panic!("no op `{name}`"));
     let mut rng = Rng::new(crate::util::derive_seed(&[b"fd", name.as_bytes()]));
     let mut settings: Vec<Vec<(usize, usize)>> = vec![vec![]];
@@ -270,7 +286,7 @@ pub fn check_op(name: &str, allowed_misses: usize, constant: &[(usize, usize)], 
             for _ in 0..3 {
                 runs += 1;
                 let params = !s.iter().any(|e| constant.contains(e));
-                failures.extend(check_once(spec, &mut rng, s, k, params, tol));
+                failures.extend(check_once(spec, &mut rng, fixed, s, k, params, tol));
             }
         }
     }
@@ -308,7 +324,7 @@ fd_tests! {
     colour: 0;
     noise: 0;
     fbm: 0;
-    cells: 0, constant (2, 3);
+    cells: 0, constant (3, 3);
     white_noise: 0;
     bricks: 0, constant (6, 1);
     tiles: 0, constant (5, 1);
@@ -331,6 +347,24 @@ fd_tests! {
     directional_warp: 1, tolerance 3e-2;
     transform: 1, tolerance 3e-2;
     normal: 0;
+}
+
+/// Cells with more cells along v than along u (long cells): the distances are
+/// measured in cell units, so the jitter gradient must follow the stretch.
+#[test]
+fn cells_stretched() {
+    let spec = find("cells").expect("cells");
+    let at = |name| spec.param_index(name).expect("param");
+    check_op_with(
+        "cells",
+        &[
+            (at("scale"), ParamValue::Int(5)),
+            (at("scale_y"), ParamValue::Int(11)),
+        ],
+        0,
+        &[(at("mode"), 3)],
+        TOLERANCE,
+    );
 }
 
 #[test]

@@ -321,7 +321,14 @@ pub static CELLS: OpSpec = OpSpec {
     doc: "cellular (Worley) noise: distance to the nearest (f1) or second nearest (f2) feature point in cell units, their difference, or the nearest cell's random value",
     inputs: &[],
     params: &[
-        int("scale", 1, 256, 8, "cells per tile"),
+        int("scale", 1, 256, 8, "cells per tile along u"),
+        int(
+            "scale_y",
+            0,
+            256,
+            0,
+            "cells per tile along v (0: same as `scale`); more cells along v squash them into long cells along u",
+        ),
         float(
             "jitter",
             0.0,
@@ -374,7 +381,9 @@ pub static CELLS: OpSpec = OpSpec {
 };
 
 struct Cells {
-    s: usize,
+    /// Cells per tile along u and along v.
+    sx: usize,
+    sy: usize,
     jitter: f32,
     /// Per cell: the feature point's offset from the cell centre before
     /// jitter (in [-1/2, 1/2)^2) and a random value.
@@ -397,10 +406,14 @@ struct Nearest {
 
 impl Cells {
     fn new(p: &P<'_>) -> Self {
-        let s = p.int("scale").max(1) as usize;
+        let sx = p.int("scale").max(1) as usize;
+        let sy = match p.int("scale_y") {
+            0 => sx,
+            k => k as usize,
+        };
         let jitter = p.f("jitter");
         let mut rng = Rng::new(p.seed("seed", 0));
-        let table = (0..s * s)
+        let table = (0..sx * sy)
             .map(|_| {
                 let (a, b, value) = (rng.next_f32(), rng.next_f32(), rng.next_f32());
                 CellPoint {
@@ -409,19 +422,27 @@ impl Cells {
                 }
             })
             .collect();
-        Self { s, jitter, table }
+        Self {
+            sx,
+            sy,
+            jitter,
+            table,
+        }
     }
 
     /// The two nearest feature points among the 3x3 neighbouring cells (the
     /// usual approximation; exact for f1 since points stay inside their cells).
     /// Compares squared distances and takes the two square roots at the end.
     fn nearest(&self, u: f32, v: f32) -> Nearest {
-        let s = self.s;
-        let (x, y) = (u * s as f32, v * s as f32);
+        let (sx, sy) = (self.sx, self.sy);
+        // In cell units, where distances are measured: a cell is square there,
+        // so unequal counts stretch the pattern in the tile.
+        let (x, y) = (u * sx as f32, v * sy as f32);
         let (cx, cy) = (x.floor(), y.floor());
-        // Wrapped cell index of `c + o` for o in -1..=1, without a division
-        // (c is within one cell of [0, s) since u, v are).
-        let wrap = |c: f32, o: i64| {
+        // Wrapped cell index of `c + o` for o in -1..=1 on an axis of `s`
+        // cells, without a division (c is within one cell of [0, s) since u,
+        // v are).
+        let wrap = |c: f32, o: i64, s: usize| {
             let k = c as i64 + o;
             let n = s as i64;
             (if k < 0 {
@@ -432,10 +453,10 @@ impl Cells {
                 k
             }) as usize
         };
-        let xs = [wrap(cx, -1), wrap(cx, 0), wrap(cx, 1)];
+        let xs = [wrap(cx, -1, sx), wrap(cx, 0, sx), wrap(cx, 1, sx)];
         let mut best = [(f32::INFINITY, 0usize, 0.0f32, 0.0f32); 2];
         for oy in 0..3 {
-            let row = wrap(cy, oy as i64 - 1) * s;
+            let row = wrap(cy, oy as i64 - 1, sy) * sx;
             let gy = cy + (oy as f32 - 1.0);
             for (ox, &col) in xs.iter().enumerate() {
                 let t = &self.table[row + col];
