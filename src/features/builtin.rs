@@ -97,6 +97,12 @@ impl FeatureExtractor for Builtin {
         self.net.features(image)
     }
 
+    /// Each layer's blur averages over the mask's pixels only (see
+    /// [`Network::masked_features`]).
+    fn masked_features(&self, image: &Planar, mask: &Planar) -> Result<Vec<Planar>, FeatureError> {
+        self.net.masked_features(image, mask)
+    }
+
     fn forward(&self, image: &Planar) -> Result<Trace, FeatureError> {
         self.net.forward(image)
     }

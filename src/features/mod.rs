@@ -68,6 +68,9 @@ pub enum FeatureError {
     /// A gradient is not shaped like its feature map.
     #[error("a layer gradient is not shaped like its feature map")]
     GradientShape,
+    /// A mask is not one channel the size of its image.
+    #[error("a mask must have one channel and its image's size")]
+    MaskShape,
     /// Two feature lists that must match do not.
     #[error("feature lists differ in layers or shapes")]
     LayerMismatch,
@@ -100,6 +103,16 @@ pub trait FeatureExtractor: Send + Sync {
 
     /// The feature maps, one per layer (cheaper than [`FeatureExtractor::forward`]).
     fn features(&self, image: &Planar) -> Result<Vec<Planar>, FeatureError>;
+
+    /// The feature maps of `image` seen only through `mask` (one channel, the
+    /// image's size, weights in `[0, 1]`), as eq. 1 compares a masked part with
+    /// masked exemplar rectangles. By default the features of `mask * image`;
+    /// an extractor whose features pool over a wide window may pool over the
+    /// mask's pixels only, so that what lies off the part does not count.
+    fn masked_features(&self, image: &Planar, mask: &Planar) -> Result<Vec<Planar>, FeatureError> {
+        let masked = image.masked(mask).map_err(|_| FeatureError::MaskShape)?;
+        self.features(&masked)
+    }
 
     /// The forward pass, keeping what [`FeatureExtractor::backward`] needs.
     fn forward(&self, image: &Planar) -> Result<Trace, FeatureError>;

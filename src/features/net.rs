@@ -131,6 +131,42 @@ impl Network {
         Ok(maps)
     }
 
+    /// The tapped feature maps of `image` seen through `mask` (one channel,
+    /// the image's size, weights in `[0, 1]`): the image is masked, the mask is
+    /// pooled along with the activations, and every box blur becomes a
+    /// normalised convolution, `blur(x * m) / blur(m)`, the mean over the
+    /// masked pixels of its window only. A plain blur would average in the
+    /// black around a thin part, the same black for every material compared
+    /// with it, and wash their differences out.
+    pub fn masked_features(
+        &self,
+        image: &Planar,
+        mask: &Planar,
+    ) -> Result<Vec<Planar>, FeatureError> {
+        self.check_input(image)?;
+        if (mask.channels, mask.width, mask.height) != (1, image.width, image.height) {
+            return Err(FeatureError::MaskShape);
+        }
+        let mut maps = Vec::with_capacity(self.taps.len());
+        let mut x = image.masked(mask).map_err(|_| FeatureError::MaskShape)?;
+        let mut m = mask.clone();
+        let mut tap = self.taps.iter().peekable();
+        for (i, op) in self.ops.iter().enumerate() {
+            x = match op {
+                Op::BoxBlur(r) => normalised_blur(&x, &m, *r),
+                Op::MaxPool2 | Op::AvgPool2 => {
+                    m = forward_op(&Op::AvgPool2, &m);
+                    forward_op(op, &x)
+                }
+                _ => forward_op(op, &x),
+            };
+            while tap.next_if(|t| t.0 == i).is_some() {
+                maps.push(x.clone());
+            }
+        }
+        Ok(maps)
+    }
+
     /// The forward pass, keeping every activation.
     pub fn forward(&self, image: &Planar) -> Result<Trace, FeatureError> {
         self.check_input(image)?;
@@ -192,6 +228,24 @@ fn forward_op(op: &Op, x: &Planar) -> Planar {
         Op::AvgPool2 => pool(x, |a, b, c, d| 0.25 * (a + b + c + d)),
         Op::BoxBlur(r) => box_blur(x, *r),
     }
+}
+
+/// `blur(x * m) / blur(m)` per channel, with `m` a one-channel weight map the
+/// size of `x`; zero where the window holds no weight.
+fn normalised_blur(x: &Planar, m: &Planar, r: usize) -> Planar {
+    let n = x.width * x.height;
+    let weight = box_blur(m, r);
+    let mut weighted = x.clone();
+    for plane in weighted.data.chunks_mut(n) {
+        plane.iter_mut().zip(&m.data).for_each(|(v, w)| *v *= w);
+    }
+    let mut y = box_blur(&weighted, r);
+    for plane in y.data.chunks_mut(n) {
+        for (v, &w) in plane.iter_mut().zip(&weight.data) {
+            *v = if w > 1e-6 { *v / w } else { 0.0 };
+        }
+    }
+    y
 }
 
 /// Separable box filter with zero padding and a fixed `1 / (2r + 1)^2` weight.
@@ -448,6 +502,123 @@ pub(crate) mod tests {
                 .fold(0.0, f32::max);
             assert!(worst < 1e-5, "radius {r}: {worst}");
         }
+    }
+
+    #[test]
+    fn normalised_blur_is_the_mean_over_masked_pixels() {
+        let x = random_planar(2, 9, 7, 5);
+        let m = random_planar(1, 9, 7, 6).map_data(|v| if v < 0.4 { 0.0 } else { v });
+        let r = 2;
+        let fast = normalised_blur(&x, &m, r);
+        let slow = Planar::from_fn(2, 9, 7, |c, px, py| {
+            let (mut s, mut w) = (0.0, 0.0);
+            for yy in py.saturating_sub(r)..(py + r + 1).min(7) {
+                for xx in px.saturating_sub(r)..(px + r + 1).min(9) {
+                    let mw = m.get(0, xx as u32, yy as u32);
+                    s += mw * x.get(c, xx as u32, yy as u32);
+                    w += mw;
+                }
+            }
+            if w > 0.0 { s / w } else { 0.0 }
+        });
+        for (a, b) in fast.data.iter().zip(&slow.data) {
+            assert!((a - b).abs() < 1e-5, "{a} vs {b}");
+        }
+    }
+
+    /// Conv, ReLU, blur; pool; conv, ReLU, blur: the shape of the built-in extractor.
+    fn blurred_net() -> Network {
+        Network {
+            ops: vec![
+                Op::Conv(random_conv(3, 4, 3, 7)),
+                Op::Relu,
+                Op::BoxBlur(3),
+                Op::AvgPool2,
+                Op::Conv(random_conv(4, 4, 3, 8)),
+                Op::Relu,
+                Op::BoxBlur(2),
+            ],
+            taps: vec![(2, "a".into()), (6, "b".into())],
+            in_channels: 3,
+        }
+    }
+
+    #[test]
+    fn masked_features_with_a_full_mask_are_the_features() {
+        let net = blurred_net();
+        let x = random_planar(3, 12, 10, 1);
+        let ones = Planar::from_fn(1, 12, 10, |_, _, _| 1.0);
+        let plain = net.features(&x).unwrap();
+        let masked = net.masked_features(&x, &ones).unwrap();
+        for (p, m) in plain.iter().zip(&masked) {
+            assert_eq!(
+                (p.channels, p.width, p.height),
+                (m.channels, m.width, m.height)
+            );
+            // Zero padding at the image border is not masking: inside, the
+            // window sums agree, and at the border a normalised blur divides
+            // by the pixels that exist where the plain one divides by the window.
+            let (w, h) = (p.width, p.height);
+            for c in 0..p.channels {
+                for y in 3..h.saturating_sub(3) {
+                    for x in 3..w.saturating_sub(3) {
+                        let (a, b) = (p.data[(c * h + y) * w + x], m.data[(c * h + y) * w + x]);
+                        assert!((a - b).abs() < 1e-4 * (1.0 + a.abs()), "{a} vs {b}");
+                    }
+                }
+            }
+        }
+        assert!(matches!(
+            net.masked_features(&x, &random_planar(1, 5, 5, 1)),
+            Err(FeatureError::MaskShape)
+        ));
+    }
+
+    #[test]
+    fn masked_features_of_a_thin_part_do_not_average_in_the_black() {
+        // A bright and a dark texture on a 2-pixel-wide part: with the plain
+        // blur, most of every window is the black around the part, the same
+        // for both, and their features come out much closer.
+        let net = blurred_net();
+        let mask = Planar::from_fn(
+            1,
+            24,
+            24,
+            |_, x, _| if (11..13).contains(&x) { 1.0 } else { 0.0 },
+        );
+        let texture = |gain: f32| random_planar(3, 24, 24, 3).map_data(|v| gain * v);
+        let distance = |a: &[Planar], b: &[Planar]| -> f32 {
+            let f = &a[0];
+            let n = f.width * f.height;
+            (0..f.channels)
+                .flat_map(|c| (0..n).map(move |i| (c, i)))
+                .filter(|&(_, i)| mask.data[i] > 0.0)
+                .map(|(c, i)| (a[0].data[c * n + i] - b[0].data[c * n + i]).powi(2))
+                .sum()
+        };
+        let (bright, dark) = (texture(1.0), texture(0.3));
+        let plain = distance(
+            &net.features(&bright.masked(&mask).unwrap()).unwrap(),
+            &net.features(&dark.masked(&mask).unwrap()).unwrap(),
+        );
+        let masked = distance(
+            &net.masked_features(&bright, &mask).unwrap(),
+            &net.masked_features(&dark, &mask).unwrap(),
+        );
+        assert!(masked > 4.0 * plain, "masked {masked} vs plain {plain}");
+        // What lies off the part does not count at all.
+        let other = random_planar(3, 24, 24, 9);
+        let mixed = Planar::from_fn(3, 24, 24, |c, x, y| {
+            if mask.get(0, x as u32, y as u32) > 0.0 {
+                bright.get(c, x as u32, y as u32)
+            } else {
+                other.get(c, x as u32, y as u32)
+            }
+        });
+        assert_eq!(
+            net.masked_features(&mixed, &mask).unwrap(),
+            net.masked_features(&bright, &mask).unwrap()
+        );
     }
 
     #[test]

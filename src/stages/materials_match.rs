@@ -57,6 +57,14 @@ crate::stage_params! {
         pub exposure_range: f64 = matching::DEFAULT_EXPOSURE_RANGE,
         /// Neutralise the reference's colour cast, read on its backdrop (the image border).
         pub white_balance: bool = true,
+        /// Divide the exemplar light's fall-off out of the exemplars, so that a rectangle's brightness does not depend on where it lies (off: on the synthetic Sweet Home 3D references it measured a few parts in a hundred worse).
+        pub flatten_exemplars: bool = false,
+        /// Pool the features over the part's pixels only, not over the black around it.
+        pub masked_pooling: bool = true,
+        /// Feature-map normalisation before eq. 1's differences: `pixel` (unit feature vectors), `layer` (by the part's energy per layer) or `plain`.
+        pub normalisation: matching::Normalisation = matching::Normalisation::Layer,
+        /// Weight of the local-mean-colour term added to eq. 1's layers (0: off).
+        pub colour_weight: f64 = 0.0,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
     }
@@ -71,6 +79,9 @@ impl MaterialsMatchParams {
             work_size: self.work_size,
             exposure_range: self.exposure_range,
             white_balance: self.white_balance,
+            masked_pooling: self.masked_pooling,
+            normalisation: self.normalisation,
+            colour_weight: self.colour_weight,
         }
     }
 }
@@ -193,20 +204,37 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
 
 /// The exemplars of a store folder, decoded once per process.
 pub(crate) fn shared_exemplars(dir: &Path) -> Result<Arc<Vec<Exemplar>>, StageError> {
-    static CACHE: OnceLock<Mutex<HashMap<PathBuf, Arc<Vec<Exemplar>>>>> = OnceLock::new();
+    shared_exemplars_lit(dir, false)
+}
+
+/// The exemplars of a store folder, decoded once per process, as rendered
+/// or with the exemplar light's fall-off divided out (`flatten`).
+fn shared_exemplars_lit(dir: &Path, flatten: bool) -> Result<Arc<Vec<Exemplar>>, StageError> {
+    type Cache = Mutex<HashMap<(PathBuf, bool), Arc<Vec<Exemplar>>>>;
+    static CACHE: OnceLock<Cache> = OnceLock::new();
     let cache = CACHE.get_or_init(Mutex::default);
+    let key = (dir.to_path_buf(), flatten);
     if let Some(hit) = cache
         .lock()
         .unwrap_or_else(PoisonError::into_inner)
-        .get(dir)
+        .get(&key)
     {
         return Ok(hit.clone());
     }
-    let loaded = Arc::new(read_exemplars(dir)?);
+    let loaded = if flatten {
+        Arc::new(
+            shared_exemplars(dir)?
+                .iter()
+                .map(Exemplar::flattened)
+                .collect(),
+        )
+    } else {
+        Arc::new(read_exemplars(dir)?)
+    };
     cache
         .lock()
         .unwrap_or_else(PoisonError::into_inner)
-        .insert(dir.to_path_buf(), loaded.clone());
+        .insert(key, loaded.clone());
     Ok(loaded)
 }
 
@@ -268,7 +296,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
@@ -329,7 +357,7 @@ impl StageKind for MaterialsMatch {
         let index = MasksIndex::read(&masks_dir)?;
         let refs = ctx.input("references")?.to_path_buf();
         let answers = read_answers(ctx.input("answers")?)?;
-        let exemplars = shared_exemplars(ctx.input("exemplars")?)?;
+        let exemplars = shared_exemplars_lit(ctx.input("exemplars")?, params.flatten_exemplars)?;
         let extractor = shared_extractor(&params.features)?;
         let mp = params.matching();
         let item = ctx.item_id().to_string();

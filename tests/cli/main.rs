@@ -13,6 +13,7 @@ mod fake_a1111;
 mod fuzz;
 mod harness;
 mod kill;
+mod matching;
 mod optimize;
 mod report;
 mod runner;
