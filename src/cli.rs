@@ -269,6 +269,12 @@ pub enum EvalCommand {
         /// Start from another material of the same category.
         #[arg(long)]
         start_from_other: bool,
+        /// Log-intensity jitter (per channel) of the reference lights.
+        #[arg(long, default_value_t = crate::eval::recover::RecoverOptions::default().light_jitter)]
+        light_jitter: f32,
+        /// Start the fit at the hidden UV scale times this (checks the UV-scale search).
+        #[arg(long, default_value_t = 1.0)]
+        start_uv_factor: f32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -1097,6 +1103,8 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             out,
             perturb,
             start_from_other,
+            light_jitter,
+            start_uv_factor,
             seed,
         } => {
             let library = match library(dirs) {
@@ -1117,6 +1125,8 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
                     assignments,
                     perturb,
                     start_from_other,
+                    light_jitter,
+                    start_uv_factor,
                     seed,
                     ..Default::default()
                 },

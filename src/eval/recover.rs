@@ -10,15 +10,18 @@
 //! ([`RecoverOptions::light_jitter`] in log intensity per channel). The fit
 //! then starts from the unperturbed library material (or from another
 //! material of the same category) and from the room's default lights, at the
-//! hidden UV scale, and runs its two stages.
+//! hidden UV scale (or one [`RecoverOptions::start_uv_factor`] off it), and
+//! runs its two stages.
 //!
 //! Two figures per part, both masked PSNR in display values:
 //! - `fit_psnr`: fitted vs reference render, in the part's own view, with the
 //!   fitted lights;
 //! - `relit_psnr`: fitted vs hidden materials, both rendered in held-out views
-//!   (candidates the selection did not choose) under held-out lights (three
-//!   free-standing area lights of other positions, sizes and colours, see
-//!   [`held_out_lights`]), over every held-out pixel of the part.
+//!   (candidates the selection did not choose, or candidates turned half an
+//!   azimuth step, chosen so that every fitted part is seen where any of them
+//!   shows it) under held-out lights (three free-standing area lights of
+//!   other positions, sizes and colours, see [`held_out_lights`]), over every
+//!   held-out pixel of the part.
 
 use std::io::Write;
 use std::time::{Duration, Instant};
@@ -53,8 +56,11 @@ pub struct RecoverOptions {
     pub start_from_other: bool,
     /// Log-intensity jitter (per channel) of the reference lights.
     pub light_jitter: f32,
-    /// Tiles per UV unit of every part (known to the fit).
+    /// Tiles per UV unit of every part in the references.
     pub uv_scale: f32,
+    /// The fit starts from `uv_scale` times this (1: from the hidden scale;
+    /// other values check the UV-scale search).
+    pub start_uv_factor: f32,
     /// Side of the square views of the fit.
     pub resolution: u32,
     /// Held-out views to relight.
@@ -80,6 +86,7 @@ impl Default for RecoverOptions {
             start_from_other: false,
             light_jitter: 0.3,
             uv_scale: 2.0,
+            start_uv_factor: 1.0,
             resolution: 256,
             held_out_views: 3,
             max_views: 0,
@@ -102,6 +109,12 @@ pub enum RecoverError {
     EmptyLibrary(String),
     #[error("no view of the mesh shows any part")]
     NothingVisible,
+    #[error("`{name}` = {value}: expected {expected}")]
+    BadOption {
+        name: &'static str,
+        value: f32,
+        expected: &'static str,
+    },
     #[error(transparent)]
     Geometry(#[from] crate::geometry::GeometryError),
     #[error(transparent)]
@@ -142,7 +155,9 @@ pub struct PartRecovery {
 #[derive(Debug, Clone, Serialize)]
 pub struct RecoverReport {
     pub parts: Vec<PartRecovery>,
-    /// Candidate indices of the fitted and the held-out views.
+    /// Candidate indices of the fitted and the held-out views; a held-out
+    /// index `n + i`, `n` being the number of candidates, is candidate `i`
+    /// turned half an azimuth step.
     pub views: Vec<usize>,
     pub held_out: Vec<usize>,
     pub curve: LossCurve,
@@ -277,7 +292,77 @@ struct Views {
     selected: Vec<usize>,
     /// Per part, the index into `selected`.
     assigned: Vec<Option<usize>>,
+    /// Indices into [`Views::held_out_cameras`].
     held_out: Vec<usize>,
+    /// The unselected candidates (at their own indices) and, at index
+    /// `candidates.len() + i`, candidate `i` turned half an azimuth step.
+    held_out_cameras: Vec<Option<Camera>>,
+}
+
+/// Candidate `c` turned by `degrees` about the vertical through its target.
+fn turned(c: &Camera, degrees: f32) -> Camera {
+    let offset = glam::Quat::from_rotation_y(degrees.to_radians()) * (c.eye - c.target);
+    Camera::look_at(c.target + offset, c.target, c.fov_y_deg, c.width, c.height)
+}
+
+/// Held-out views from `pool` (per camera, per part pixel counts; `None`
+/// for cameras the fit uses): first, greedily, the camera that brings the
+/// most fitted parts to `threshold` pixels (or to the most any camera shows
+/// of them, when that is less), so that every part the fit saw is judged
+/// under held-out light where any camera allows; then, up to `wanted`, the
+/// camera adding the most pixels of the parts shown least so far.
+fn pick_held_out(
+    pool: &[Option<Vec<u64>>],
+    fitted: &[bool],
+    threshold: u64,
+    wanted: usize,
+) -> Vec<usize> {
+    let parts = fitted.len();
+    let best_seen: Vec<u64> = (0..parts)
+        .map(|p| pool.iter().flatten().map(|c| c[p]).max().unwrap_or(0))
+        .collect();
+    let need: Vec<u64> = (0..parts)
+        .map(|p| {
+            if fitted[p] {
+                threshold.min(best_seen[p])
+            } else {
+                0
+            }
+        })
+        .collect();
+    let mut seen = vec![0u64; parts];
+    let mut chosen: Vec<usize> = Vec::new();
+    let free = |v: usize, chosen: &[usize]| pool[v].is_some() && !chosen.contains(&v);
+    loop {
+        let uncovered: Vec<usize> = (0..parts)
+            .filter(|&p| need[p] > 0 && seen[p] < need[p])
+            .collect();
+        let covers = |c: &[u64]| {
+            uncovered
+                .iter()
+                .filter(|&&p| seen[p] + c[p] >= need[p])
+                .count()
+        };
+        let cap = threshold.saturating_mul(4);
+        let pixels = |c: &[u64]| {
+            (0..parts)
+                .map(|p| c[p].min(cap.saturating_sub(seen[p])))
+                .sum::<u64>()
+        };
+        let best = (0..pool.len())
+            .filter(|&v| free(v, &chosen))
+            .filter_map(|v| pool[v].as_ref().map(|c| (v, c)))
+            .max_by_key(|(v, c)| (covers(c), pixels(c), std::cmp::Reverse(*v)));
+        let Some((v, c)) = best else { break };
+        if chosen.len() >= wanted && covers(c) == 0 {
+            break;
+        }
+        for p in 0..parts {
+            seen[p] += c[p];
+        }
+        chosen.push(v);
+    }
+    chosen
 }
 
 fn choose_views(
@@ -292,10 +377,13 @@ fn choose_views(
     let (centre, radius) = mesh.bounding_sphere();
     let candidates = grid.candidates(centre, radius)?;
     let parts = mesh.parts.len();
+    let count = |camera: &Camera| {
+        let ids = part_mask(mesh, &renderer.geometry.mesh_bvh, camera);
+        part_pixel_counts(&ids, parts)
+    };
     let mut counts = vec![vec![0u64; candidates.len()]; parts];
     for v in &candidates {
-        let ids = part_mask(mesh, &renderer.geometry.mesh_bvh, &v.camera);
-        for (p, c) in part_pixel_counts(&ids, parts).into_iter().enumerate() {
+        for (p, c) in count(&v.camera).into_iter().enumerate() {
             counts[p][v.index] = c;
         }
     }
@@ -303,37 +391,57 @@ fn choose_views(
         / f64::from(crate::geometry::views::DEFAULT_RESOLUTION).powi(2);
     let threshold = ((DEFAULT_PIXEL_THRESHOLD as f64 * area).round() as u64).max(1);
     let selection = select_views(&counts, grid.front_index(), threshold);
-    let assigned = selection
+    let mut selected = selection.views;
+    let mut assigned: Vec<Option<usize>> = selection
         .parts
         .iter()
-        .map(|a| {
-            a.view
-                .and_then(|v| selection.views.iter().position(|&s| s == v))
+        .map(|a| a.view.and_then(|v| selected.iter().position(|&s| s == v)))
+        .collect();
+    if options.max_views > 0 && selected.len() > options.max_views {
+        selected.truncate(options.max_views);
+        for a in &mut assigned {
+            *a = a.filter(|&i| i < options.max_views);
+        }
+    }
+    let mut held_out_cameras: Vec<Option<Camera>> = candidates
+        .iter()
+        .map(|v| (!selected.contains(&v.index)).then_some(v.camera))
+        .collect();
+    if options.held_out_views > 0 {
+        // A part the selection shows in one view only may be visible in no
+        // other candidate; cameras between the grid's are never fitted.
+        let step = 360.0 / grid.azimuths.max(1) as f32;
+        held_out_cameras.extend(
+            candidates
+                .iter()
+                .map(|v| Some(turned(&v.camera, step / 2.0))),
+        );
+    }
+    let pool: Vec<Option<Vec<u64>>> = held_out_cameras
+        .iter()
+        .enumerate()
+        .map(|(i, c)| {
+            c.as_ref().map(|c| {
+                if i < candidates.len() {
+                    (0..parts).map(|p| counts[p][i]).collect()
+                } else {
+                    count(c)
+                }
+            })
         })
         .collect();
-    // Held-out views: greedily, the unselected candidate adding the most
-    // pixels of parts the held-out set shows least so far.
-    let mut held_out: Vec<usize> = Vec::new();
-    let mut seen = vec![0u64; parts];
-    for _ in 0..options.held_out_views {
-        let best = (0..candidates.len())
-            .filter(|v| !selection.views.contains(v) && !held_out.contains(v))
-            .max_by_key(|&v| {
-                (0..parts)
-                    .map(|p| counts[p][v].min(threshold.saturating_mul(4).saturating_sub(seen[p])))
-                    .sum::<u64>()
-            });
-        let Some(v) = best else { break };
-        for p in 0..parts {
-            seen[p] += counts[p][v];
-        }
-        held_out.push(v);
-    }
+    let fitted: Vec<bool> = assigned.iter().map(Option::is_some).collect();
+    let held_out = if options.held_out_views == 0 {
+        Vec::new()
+    } else {
+        pick_held_out(&pool, &fitted, threshold, options.held_out_views)
+    };
     Ok(Views {
         candidates,
-        selected: selection.views,
+        selected,
         assigned,
         held_out,
+        held_out_cameras,
     })
 }
 
@@ -387,6 +495,29 @@ pub fn recover(
     mut progress: impl FnMut(usize, f64),
 ) -> Result<RecoverReport, RecoverError> {
     let start_time = Instant::now();
+    let positive = |name, value: f32| {
+        (value.is_finite() && value > 0.0)
+            .then_some(())
+            .ok_or(RecoverError::BadOption {
+                name,
+                value,
+                expected: "a finite number > 0",
+            })
+    };
+    positive("uv_scale", options.uv_scale)?;
+    positive("start_uv_factor", options.start_uv_factor)?;
+    for (name, value) in [
+        ("perturb", options.perturb),
+        ("light_jitter", options.light_jitter),
+    ] {
+        if !(value.is_finite() && value >= 0.0) {
+            return Err(RecoverError::BadOption {
+                name,
+                value,
+                expected: "a finite number >= 0",
+            });
+        }
+    }
     let parts = mesh.parts.len();
     for (part, _) in &options.assignments {
         if !mesh.parts.iter().any(|p| &p.name == part) {
@@ -433,13 +564,7 @@ pub fn recover(
     let bounds = mesh.bounds().ok_or(RecoverError::NothingVisible)?;
     let scene = Scene::adaptive(&bounds, &options.room);
     let renderer = SceneRenderer::new(mesh, &scene, &options.render)?;
-    let mut views = choose_views(mesh, &renderer, options)?;
-    if options.max_views > 0 && views.selected.len() > options.max_views {
-        views.selected.truncate(options.max_views);
-        for a in &mut views.assigned {
-            *a = a.filter(|&i| i < options.max_views);
-        }
-    }
+    let views = choose_views(mesh, &renderer, options)?;
     if views.selected.is_empty() {
         return Err(RecoverError::NothingVisible);
     }
@@ -481,10 +606,12 @@ pub fn recover(
             target,
         });
     }
+    let start_scale = options.uv_scale * options.start_uv_factor;
+    let start_scales = vec![start_scale; parts];
     let fit_parts: Vec<FitPart> = (0..parts)
         .map(|p| FitPart {
             graph: starts[p].clone(),
-            uv_scale: options.uv_scale,
+            uv_scale: start_scale,
             view: views.assigned[p],
         })
         .collect();
@@ -537,8 +664,13 @@ pub fn recover(
             Some(&result.radiance),
             &bg,
         );
-        let initial =
-            renderer.render_textures(&fv.view, &start_tex, &scales, Some(&scene.radiances()), &bg);
+        let initial = renderer.render_textures(
+            &fv.view,
+            &start_tex,
+            &start_scales,
+            Some(&scene.radiances()),
+            &bg,
+        );
         for mask in &masks_of_view[i] {
             let r = &mut reports[mask.part];
             r.pixels = mask.count;
@@ -555,7 +687,8 @@ pub fn recover(
     let mut se = vec![0.0f64; parts];
     let mut n = vec![0usize; parts];
     for &v in &views.held_out {
-        let prepared = relit_renderer.prepare(&views.candidates[v].camera);
+        let camera = views.held_out_cameras[v].expect("held-out views are in the pool");
+        let prepared = relit_renderer.prepare(&camera);
         let truth_img = relit_renderer.render_textures(&prepared, &true_tex, &scales, None, &bg);
         let fitted_img =
             relit_renderer.render_textures(&prepared, &fitted_tex, &fitted_scales, None, &bg);
@@ -639,6 +772,14 @@ pub fn print_table(name: &str, report: &RecoverReport, out: &mut dyn Write) -> s
             p.param_error
         )?;
     }
+    let rgb = |l: &[[f32; 3]]| {
+        l.iter()
+            .map(|c| format!("({:.2} {:.2} {:.2})", c[0], c[1], c[2]))
+            .collect::<Vec<_>>()
+            .join(" ")
+    };
+    writeln!(out, "  true lights:   {}", rgb(&report.true_lights))?;
+    writeln!(out, "  fitted lights: {}", rgb(&report.fitted_lights))?;
     Ok(())
 }
 
@@ -669,4 +810,75 @@ pub fn csv_rows(mesh: &str, report: &RecoverReport) -> Vec<String> {
             )
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::features::Builtin;
+    use crate::render::shade::tests::three_part_cube;
+
+    #[test]
+    fn held_out_views_cover_every_fitted_part_the_pool_shows() {
+        // Part 0 is everywhere, part 1 only in camera 3 (a few pixels), part
+        // 2 in no camera, part 3 is not fitted; camera 1 is a fitted view.
+        let pool = vec![
+            Some(vec![500, 0, 0, 900]),
+            None,
+            Some(vec![400, 0, 0, 0]),
+            Some(vec![100, 7, 0, 0]),
+        ];
+        let fitted = [true, true, true, false];
+        // One view wanted, but only camera 3 shows part 1: it comes first.
+        assert_eq!(pick_held_out(&pool, &fitted, 50, 1), vec![3]);
+        // Then the most new pixels (camera 0 has more of part 0 than camera 2).
+        assert_eq!(pick_held_out(&pool, &fitted, 50, 2), vec![3, 0]);
+        // Never a fitted view, never one twice.
+        assert_eq!(pick_held_out(&pool, &fitted, 50, 5), vec![3, 0, 2]);
+        assert!(pick_held_out(&pool, &fitted, 50, 0).contains(&3));
+    }
+
+    #[test]
+    fn the_uv_scale_search_finds_the_hidden_scale_from_half_of_it() {
+        let mut mesh = three_part_cube();
+        mesh.parts.truncate(2);
+        for t in &mut mesh.triangle_parts {
+            *t = (*t).min(1);
+        }
+        let library = Library::embedded().unwrap();
+        let options = RecoverOptions {
+            assignments: vec![
+                ("a".into(), "red_bricks".into()),
+                ("b".into(), "checker_floor".into()),
+            ],
+            start_uv_factor: 0.5,
+            resolution: 64,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 32,
+                material_iters: 4,
+                joint_iters: 0,
+                uv_scale_trial_iters: 4,
+                ..FitOptions::default()
+            },
+            ..RecoverOptions::default()
+        };
+        let report = recover(&mesh, &library, &Builtin::new(), &options, |_, _| {}).unwrap();
+        for p in report.parts.iter().filter(|p| p.view.is_some()) {
+            assert_eq!(p.uv_scale, p.true_uv_scale, "{p:?}");
+            assert!(p.fit_psnr > p.start_psnr + 3.0, "{p:?}");
+        }
+        assert!(report.parts.iter().any(|p| p.view.is_some()));
+        let bad = RecoverOptions {
+            start_uv_factor: 0.0,
+            ..options
+        };
+        assert!(matches!(
+            recover(&mesh, &library, &Builtin::new(), &bad, |_, _| {}),
+            Err(RecoverError::BadOption {
+                name: "start_uv_factor",
+                ..
+            })
+        ));
+    }
 }

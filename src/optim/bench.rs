@@ -159,13 +159,15 @@ pub fn bench_optimize(
         let full = recover(mesh, library, extractor, &defaults, |_, _| {})?;
         let _ = writeln!(
             out,
-            "default fit: {} views at {}^2, {} + {} iterations, {}^2 maps, UV-scale search over {} factors: fit {:.1} s ({:.1} s with references and relighting)",
+            "default fit: {} views at {}^2, {} + {} iterations, {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations): fit {:.1} s ({:.1} s with references and relighting)",
             full.views.len(),
             defaults.resolution,
             defaults.fit.material_iters,
             defaults.fit.joint_iters,
             defaults.fit.map_size,
             defaults.fit.uv_scale_factors.len(),
+            defaults.fit.uv_scale_trials,
+            defaults.fit.uv_scale_trial_iters,
             full.fit_time.as_secs_f64(),
             full.total_time.as_secs_f64()
         );

@@ -55,11 +55,22 @@ pub struct FitOptions {
     /// Multipliers of each part's initial UV scale tried before the fit
     /// (see [`search_uv_scales`]); empty to keep the initial scales.
     pub uv_scale_factors: Vec<f32>,
+    /// Of those, the best this many per part (by their score at the start)
+    /// are tried in short fits against the initial scale; 0 decides by the
+    /// scores at the start alone.
+    pub uv_scale_trials: usize,
+    /// Stage-1 iterations of each trial fit.
+    pub uv_scale_trial_iters: usize,
+    /// A scale replaces the initial one only when its score is lower by at
+    /// least this fraction.
+    pub uv_scale_margin: f32,
 }
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
 /// working resolution fits in well under a minute on two cores, and the loss
-/// has flattened by then. A step of 0.01 in normalised units is a percent of
+/// has flattened by then. Two trial scales of ten iterations each (plus the
+/// initial scale's) add a quarter to that; a 5% margin keeps the matched
+/// scale against candidates that only tie it. A step of 0.01 in normalised units is a percent of
 /// each parameter's range; lights move ten times faster in log units (a step
 /// is 10% of intensity), since they start far from any reference's exposure.
 impl Default for FitOptions {
@@ -75,6 +86,9 @@ impl Default for FitOptions {
             weights: LossWeights::default(),
             gram_size: super::loss::DEFAULT_GRAM_SIZE,
             uv_scale_factors: DEFAULT_UV_SCALE_FACTORS.to_vec(),
+            uv_scale_trials: 2,
+            uv_scale_trial_iters: 10,
+            uv_scale_margin: 0.05,
         }
     }
 }
@@ -179,10 +193,47 @@ pub enum FitError {
     Graph { part: usize, reason: String },
 }
 
-/// The UV scale of every part after trying `parts[p].uv_scale * f` for each
-/// factor `f` with the initial graphs and lights: per part, the scale whose
-/// render has the lowest [`part_scores`] in the part's view (parts no view
-/// shows keep theirs).
+/// The [`part_scores`] of every part rendered with `textures` at `scales`
+/// in its own view (infinite for parts no view shows).
+fn score_parts(
+    views: &[FitView],
+    parts: &[FitPart],
+    textures: &[Texture],
+    scales: &[f32],
+    radiance: &[[f32; 3]],
+    extractor: &dyn FeatureExtractor,
+    weights: &LossWeights,
+) -> Result<Vec<f64>, FitError> {
+    let mut scores = vec![f64::INFINITY; parts.len()];
+    let materials: Vec<PartMaterial<'_>> = textures
+        .iter()
+        .zip(scales)
+        .map(|(texture, &uv_scale)| PartMaterial { texture, uv_scale })
+        .collect();
+    for (v, fv) in views.iter().enumerate() {
+        let active: Vec<bool> = parts.iter().map(|p| p.view == Some(v)).collect();
+        let shaded = shade(&fv.view, &materials, radiance, Some(&active), false);
+        let mut img = fv.target.reference.clone();
+        shaded.write_display(&fv.view, &mut img.data);
+        for (part, score) in part_scores(&img, &fv.target, extractor, weights)? {
+            scores[part] = score;
+        }
+    }
+    Ok(scores)
+}
+
+/// The UV scale of every part, refined from `parts[p].uv_scale`.
+///
+/// A periodic texture's scale has no wide basin for gradients, so scales are
+/// compared, not descended: first every `uv_scale * f` of the factors with
+/// the initial graphs and lights ([`part_scores`] in the part's view). At the
+/// start those scores also measure how far the colours are from the
+/// reference (wrong lights, perturbed parameters), which can favour a wrong
+/// scale whose texture averages out closer to the mean, so they only
+/// shortlist: the best [`FitOptions::uv_scale_trials`] per part, and the
+/// initial scale, each get a short materials-only fit, and the scores after
+/// it decide. A scale replaces the initial one only when it wins by
+/// [`FitOptions::uv_scale_margin`]. Parts no view shows keep theirs.
 pub fn search_uv_scales(
     views: &[FitView],
     parts: &[FitPart],
@@ -190,38 +241,104 @@ pub fn search_uv_scales(
     extractor: &dyn FeatureExtractor,
     options: &FitOptions,
 ) -> Result<Vec<f32>, FitError> {
-    let mut best: Vec<(f32, f64)> = parts.iter().map(|p| (p.uv_scale, f64::INFINITY)).collect();
-    if options.uv_scale_factors.is_empty() {
-        return Ok(best.iter().map(|b| b.0).collect());
+    let initial: Vec<f32> = parts.iter().map(|p| p.uv_scale).collect();
+    let factors: Vec<f32> = options
+        .uv_scale_factors
+        .iter()
+        .copied()
+        .filter(|&f| f.is_finite() && f > 0.0 && f != 1.0)
+        .collect();
+    if factors.is_empty() || views.is_empty() {
+        return Ok(initial);
     }
     let textures: Vec<Texture> = parts
         .iter()
         .map(|p| Texture::from_maps(&p.graph.evaluate(options.map_size)))
         .collect();
-    let active: Vec<Vec<bool>> = (0..views.len())
-        .map(|v| parts.iter().map(|p| p.view == Some(v)).collect())
-        .collect();
-    for &f in &options.uv_scale_factors {
-        let materials: Vec<PartMaterial<'_>> = textures
+    let score = |scales: &[f32], textures: &[Texture]| {
+        score_parts(
+            views,
+            parts,
+            textures,
+            scales,
+            radiance,
+            extractor,
+            &options.weights,
+        )
+    };
+    // Per part, (scale, score at the start), the initial scale first.
+    let mut coarse: Vec<Vec<(f32, f64)>> = vec![Vec::new(); parts.len()];
+    for f in std::iter::once(1.0).chain(factors.iter().copied()) {
+        let scales: Vec<f32> = initial.iter().map(|s| s * f).collect();
+        for (p, s) in score(&scales, &textures)?.into_iter().enumerate() {
+            coarse[p].push((scales[p], s));
+        }
+    }
+    let margin = f64::from(options.uv_scale_margin.clamp(0.0, 1.0));
+    let pick = |scored: &[(f32, f64)]| {
+        let (s0, base) = scored[0];
+        scored[1..]
             .iter()
-            .zip(parts)
-            .map(|(texture, p)| PartMaterial {
-                texture,
-                uv_scale: p.uv_scale * f,
+            .filter(|c| c.1 < base * (1.0 - margin))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(s0, |c| c.0)
+    };
+    if options.uv_scale_trials == 0 || options.uv_scale_trial_iters == 0 {
+        return Ok(coarse.iter().map(|c| pick(c)).collect());
+    }
+    // Trial `r` fits every part at its `r`-th shortlisted scale at once (the
+    // parts' materials-only losses are independent of each other).
+    let shortlists: Vec<Vec<f32>> = coarse
+        .iter()
+        .map(|c| {
+            let mut others = c[1..].to_vec();
+            others.sort_by(|a, b| a.1.total_cmp(&b.1));
+            std::iter::once(c[0].0)
+                .chain(others.iter().take(options.uv_scale_trials).map(|o| o.0))
+                .collect()
+        })
+        .collect();
+    let trial_options = FitOptions {
+        material_iters: options.uv_scale_trial_iters,
+        joint_iters: 0,
+        uv_scale_factors: Vec::new(),
+        ..options.clone()
+    };
+    let mut trials: Vec<Vec<(f32, f64)>> = vec![Vec::new(); parts.len()];
+    for r in 0..=options.uv_scale_trials {
+        let scales: Vec<f32> = shortlists
+            .iter()
+            .zip(&initial)
+            .map(|(l, &s)| l.get(r).copied().unwrap_or(s))
+            .collect();
+        let trial_parts: Vec<FitPart> = parts
+            .iter()
+            .zip(&scales)
+            .map(|(p, &uv_scale)| FitPart {
+                uv_scale,
+                ..p.clone()
             })
             .collect();
-        for (v, a) in views.iter().zip(&active) {
-            let shaded = shade(&v.view, &materials, radiance, Some(a), false);
-            let mut img = v.target.reference.clone();
-            shaded.write_display(&v.view, &mut img.data);
-            for (part, score) in part_scores(&img, &v.target, extractor, &options.weights)? {
-                if score < best[part].1 {
-                    best[part] = (parts[part].uv_scale * f, score);
-                }
+        let result = fit(
+            views,
+            &trial_parts,
+            radiance,
+            extractor,
+            &trial_options,
+            |_, _| true,
+        )?;
+        let fitted: Vec<Texture> = result
+            .graphs
+            .iter()
+            .map(|g| Texture::from_maps(&g.evaluate(options.map_size)))
+            .collect();
+        for (p, s) in score(&scales, &fitted)?.into_iter().enumerate() {
+            if r < shortlists[p].len() {
+                trials[p].push((scales[p], s));
             }
         }
     }
-    Ok(best.iter().map(|b| b.0).collect())
+    Ok(trials.iter().map(|t| pick(t)).collect())
 }
 
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and

@@ -110,6 +110,12 @@ crate::stage_params! {
         pub uv_scale: f32 = 0.0,
         /// Multipliers of the initial UV scale tried before the fit, the best kept per part; `[]` keeps it.
         pub uv_scale_factors: Vec<f32> = DEFAULT_UV_SCALE_FACTORS.to_vec(),
+        /// Of those, the best this many per part get a short trial fit against the initial scale; 0: scores at the start decide.
+        pub uv_scale_trials: usize = FitOptions::default().uv_scale_trials,
+        /// Stage-1 iterations of each trial fit.
+        pub uv_scale_trial_iters: usize = FitOptions::default().uv_scale_trial_iters,
+        /// A scale replaces the initial one only when its score is lower by this fraction.
+        pub uv_scale_margin: f32 = FitOptions::default().uv_scale_margin,
         /// The adaptive room: `{wall_gap, wall_height, albedo, light_size, light_height, top_irradiance, wall_irradiance}`.
         pub room: RoomOptions = RoomOptions::default(),
         /// Ray-casting: `{light_samples, bounce_samples, room_grid, room_light_samples, seed}`.
@@ -130,6 +136,9 @@ impl MaterialsOptimizeParams {
             weights: self.weights,
             gram_size: self.gram_size,
             uv_scale_factors: self.uv_scale_factors.clone(),
+            uv_scale_trials: self.uv_scale_trials,
+            uv_scale_trial_iters: self.uv_scale_trial_iters,
+            uv_scale_margin: self.uv_scale_margin,
         }
     }
 }
@@ -305,6 +314,12 @@ impl StageKind for MaterialsOptimize {
         }
         if !(params.uv_scale >= 0.0 && params.uv_scale.is_finite()) {
             return Err("param `uv_scale` must be >= 0 (0: from the matches)".into());
+        }
+        if !(0.0..1.0).contains(&params.uv_scale_margin) {
+            return Err(format!(
+                "param `uv_scale_margin` = {} should be in [0, 1)",
+                params.uv_scale_margin
+            ));
         }
         if params.render.light_samples == 0 || params.render.light_samples > 16 {
             return Err("param `render.light_samples` should be in [1, 16]".into());
