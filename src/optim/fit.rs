@@ -55,9 +55,9 @@ pub struct FitOptions {
     /// Multipliers of each part's initial UV scale tried before the fit
     /// (see [`search_uv_scales`]); empty to keep the initial scales.
     pub uv_scale_factors: Vec<f32>,
-    /// Of those, the best this many per part (by their score at the start)
-    /// are tried in short fits against the initial scale; 0 decides by the
-    /// scores at the start alone.
+    /// Of those, the best this many per part (scored with the graphs of a
+    /// short fit at the initial scale) get short fits of their own against
+    /// it; 0 decides by the scores with the initial graphs alone.
     pub uv_scale_trials: usize,
     /// Stage-1 iterations of each trial fit.
     pub uv_scale_trial_iters: usize,
@@ -68,8 +68,8 @@ pub struct FitOptions {
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
 /// working resolution fits in well under a minute on two cores, and the loss
-/// has flattened by then. Two trial scales of ten iterations each (plus the
-/// initial scale's) add a quarter to that; a 5% margin keeps the matched
+/// has flattened by then. Ten-iteration trial fits of the initial scale and
+/// of two others add a quarter to that; a 5% margin keeps the matched
 /// scale against candidates that only tie it. A step of 0.01 in normalised units is a percent of
 /// each parameter's range; lights move ten times faster in log units (a step
 /// is 10% of intensity), since they start far from any reference's exposure.
@@ -225,15 +225,17 @@ fn score_parts(
 /// The UV scale of every part, refined from `parts[p].uv_scale`.
 ///
 /// A periodic texture's scale has no wide basin for gradients, so scales are
-/// compared, not descended: first every `uv_scale * f` of the factors with
-/// the initial graphs and lights ([`part_scores`] in the part's view). At the
-/// start those scores also measure how far the colours are from the
-/// reference (wrong lights, perturbed parameters), which can favour a wrong
-/// scale whose texture averages out closer to the mean, so they only
-/// shortlist: the best [`FitOptions::uv_scale_trials`] per part, and the
-/// initial scale, each get a short materials-only fit, and the scores after
-/// it decide. A scale replaces the initial one only when it wins by
-/// [`FitOptions::uv_scale_margin`]. Parts no view shows keep theirs.
+/// compared, not descended. Scores at the start also measure how far the
+/// colours are from the reference (wrong lights, perturbed parameters),
+/// which can favour a wrong scale whose texture averages out closer to the
+/// mean; so the initial scale first gets a short materials-only fit (the
+/// colours settle), every `uv_scale * f` of the factors is scored
+/// ([`part_scores`] in the part's view) with those fitted graphs, and the
+/// best [`FitOptions::uv_scale_trials`] per part get a short fit of their
+/// own. A scale replaces the initial one only when its score after its fit
+/// beats the initial scale's by [`FitOptions::uv_scale_margin`]. Without
+/// trials, the scores with the initial graphs decide. Parts no view shows
+/// keep theirs.
 pub fn search_uv_scales(
     views: &[FitView],
     parts: &[FitPart],
@@ -251,10 +253,11 @@ pub fn search_uv_scales(
     if factors.is_empty() || views.is_empty() {
         return Ok(initial);
     }
-    let textures: Vec<Texture> = parts
-        .iter()
-        .map(|p| Texture::from_maps(&p.graph.evaluate(options.map_size)))
-        .collect();
+    let evaluate = |graphs: &mut dyn Iterator<Item = &Graph>| -> Vec<Texture> {
+        graphs
+            .map(|g| Texture::from_maps(&g.evaluate(options.map_size)))
+            .collect()
+    };
     let score = |scales: &[f32], textures: &[Texture]| {
         score_parts(
             views,
@@ -266,54 +269,20 @@ pub fn search_uv_scales(
             &options.weights,
         )
     };
-    // Per part, (scale, score at the start), the initial scale first.
-    let mut coarse: Vec<Vec<(f32, f64)>> = vec![Vec::new(); parts.len()];
-    for f in std::iter::once(1.0).chain(factors.iter().copied()) {
-        let scales: Vec<f32> = initial.iter().map(|s| s * f).collect();
-        for (p, s) in score(&scales, &textures)?.into_iter().enumerate() {
-            coarse[p].push((scales[p], s));
-        }
-    }
-    let margin = f64::from(options.uv_scale_margin.clamp(0.0, 1.0));
-    let pick = |scored: &[(f32, f64)]| {
-        let (s0, base) = scored[0];
-        scored[1..]
-            .iter()
-            .filter(|c| c.1 < base * (1.0 - margin))
-            .min_by(|a, b| a.1.total_cmp(&b.1))
-            .map_or(s0, |c| c.0)
-    };
-    if options.uv_scale_trials == 0 || options.uv_scale_trial_iters == 0 {
-        return Ok(coarse.iter().map(|c| pick(c)).collect());
-    }
-    // Trial `r` fits every part at its `r`-th shortlisted scale at once (the
-    // parts' materials-only losses are independent of each other).
-    let shortlists: Vec<Vec<f32>> = coarse
-        .iter()
-        .map(|c| {
-            let mut others = c[1..].to_vec();
-            others.sort_by(|a, b| a.1.total_cmp(&b.1));
-            std::iter::once(c[0].0)
-                .chain(others.iter().take(options.uv_scale_trials).map(|o| o.0))
-                .collect()
-        })
-        .collect();
     let trial_options = FitOptions {
         material_iters: options.uv_scale_trial_iters,
         joint_iters: 0,
         uv_scale_factors: Vec::new(),
         ..options.clone()
     };
-    let mut trials: Vec<Vec<(f32, f64)>> = vec![Vec::new(); parts.len()];
-    for r in 0..=options.uv_scale_trials {
-        let scales: Vec<f32> = shortlists
-            .iter()
-            .zip(&initial)
-            .map(|(l, &s)| l.get(r).copied().unwrap_or(s))
-            .collect();
+    let trials_on = options.uv_scale_trials > 0 && options.uv_scale_trial_iters > 0;
+    // A short fit of every part at its scale in `scales` at once (the parts'
+    // materials-only losses are independent of each other): the fitted
+    // textures and their scores.
+    let trial = |scales: &[f32]| -> Result<(Vec<Texture>, Vec<f64>), FitError> {
         let trial_parts: Vec<FitPart> = parts
             .iter()
-            .zip(&scales)
+            .zip(scales)
             .map(|(p, &uv_scale)| FitPart {
                 uv_scale,
                 ..p.clone()
@@ -327,18 +296,68 @@ pub fn search_uv_scales(
             &trial_options,
             |_, _| true,
         )?;
-        let fitted: Vec<Texture> = result
-            .graphs
+        let textures = evaluate(&mut result.graphs.iter());
+        let scores = score(scales, &textures)?;
+        Ok((textures, scores))
+    };
+    let (base, base_scores) = if trials_on {
+        trial(&initial)?
+    } else {
+        let textures = evaluate(&mut parts.iter().map(|p| &p.graph));
+        let scores = score(&initial, &textures)?;
+        (textures, scores)
+    };
+    // Per part, (scale, score), the initial scale first.
+    let mut scored: Vec<Vec<(f32, f64)>> = initial
+        .iter()
+        .zip(&base_scores)
+        .map(|(&s, &v)| vec![(s, v)])
+        .collect();
+    for &f in &factors {
+        let scales: Vec<f32> = initial.iter().map(|s| s * f).collect();
+        for (p, v) in score(&scales, &base)?.into_iter().enumerate() {
+            scored[p].push((scales[p], v));
+        }
+    }
+    let margin = f64::from(options.uv_scale_margin.clamp(0.0, 1.0));
+    let pick = |scored: &[(f32, f64)]| {
+        let (s0, v0) = scored[0];
+        scored[1..]
             .iter()
-            .map(|g| Texture::from_maps(&g.evaluate(options.map_size)))
+            .filter(|c| c.1 < v0 * (1.0 - margin))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
+            .map_or(s0, |c| c.0)
+    };
+    if !trials_on {
+        return Ok(scored.iter().map(|c| pick(c)).collect());
+    }
+    let shortlists: Vec<Vec<f32>> = scored
+        .iter()
+        .map(|c| {
+            let mut others = c[1..].to_vec();
+            others.sort_by(|a, b| a.1.total_cmp(&b.1));
+            others
+                .iter()
+                .take(options.uv_scale_trials)
+                .map(|o| o.0)
+                .collect()
+        })
+        .collect();
+    let mut decided: Vec<Vec<(f32, f64)>> = scored.iter().map(|c| vec![c[0]]).collect();
+    for r in 0..options.uv_scale_trials {
+        let scales: Vec<f32> = shortlists
+            .iter()
+            .zip(&initial)
+            .map(|(l, &s)| l.get(r).copied().unwrap_or(s))
             .collect();
-        for (p, s) in score(&scales, &fitted)?.into_iter().enumerate() {
+        let (_, scores) = trial(&scales)?;
+        for (p, v) in scores.into_iter().enumerate() {
             if r < shortlists[p].len() {
-                trials[p].push((scales[p], s));
+                decided[p].push((scales[p], v));
             }
         }
     }
-    Ok(trials.iter().map(|t| pick(t)).collect())
+    Ok(decided.iter().map(|t| pick(t)).collect())
 }
 
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and
