@@ -104,9 +104,10 @@ fn graph_gradient_matches_finite_differences_end_to_end() {
     let light = ExemplarLight::default();
     for name in ["red_bricks", "carrara", "denim", "rusted_iron"] {
         let truth = &lib.get(name).expect("material").graph;
-        // 64 pixels, not fewer: a marble's hairline veins (~1% of the tile)
-        // must span a pixel, or every warp param moves them across the
-        // kinks of the bilinear lookups and differences measure neither side.
+        // 64 pixels, not fewer: at 32 the thin veins of carrara are under a
+        // pixel wide, and its vein warps (bold and cross veins) and turbulence
+        // levels move them across the kinks of the bilinear lookups, where
+        // central differences measure neither side.
         let target = render_exemplar(&truth.evaluate(64), &light);
         let mut g = truth.clone();
         let p0: Vec<f32> = truth
