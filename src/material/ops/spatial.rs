@@ -238,15 +238,25 @@ fn stencil_step(n: usize) -> usize {
     (n / 512).max(1)
 }
 
+/// The neighbours `k` pixels before and after `i` on a wrapped axis of `n`
+/// pixels (`k <= n`), without the integer divisions of `%`: this runs for
+/// every pixel of every warp.
+#[inline]
+fn wrapped_neighbours(i: usize, k: usize, n: usize) -> (usize, usize) {
+    let before = if i >= k { i - k } else { i + n - k };
+    let after = if i + k >= n { i + k - n } else { i + k };
+    (before, after)
+}
+
 /// Central-difference gradient of a grey image, in tile units, with a stencil
 /// of `k` pixels: (d/du, d/dv) per pixel.
 fn gradient(h: &Image, k: usize) -> Image {
     let n = h.n;
     let scale = n as f32 / (2 * k) as f32;
     Image::from_rows(n, 2, |j, row| {
-        let (jm, jp) = ((j + n - k % n) % n, (j + k) % n);
+        let (jm, jp) = wrapped_neighbours(j, k, n);
         for i in 0..n {
-            let (im, ip) = ((i + n - k % n) % n, (i + k) % n);
+            let (im, ip) = wrapped_neighbours(i, k, n);
             row[2 * i] = (h.data[j * n + ip] - h.data[j * n + im]) * scale;
             row[2 * i + 1] = (h.data[jp * n + i] - h.data[jm * n + i]) * scale;
         }
@@ -259,9 +269,9 @@ fn gradient_adjoint(dg: &Image, k: usize) -> Image {
     let n = dg.n;
     let scale = n as f32 / (2 * k) as f32;
     Image::from_rows(n, 1, |j, row| {
-        let (jm, jp) = ((j + n - k % n) % n, (j + k) % n);
+        let (jm, jp) = wrapped_neighbours(j, k, n);
         for (i, o) in row.iter_mut().enumerate() {
-            let (im, ip) = ((i + n - k % n) % n, (i + k) % n);
+            let (im, ip) = wrapped_neighbours(i, k, n);
             *o = (dg.data[2 * (j * n + im)] - dg.data[2 * (j * n + ip)]
                 + dg.data[2 * (jm * n + i) + 1]
                 - dg.data[2 * (jp * n + i) + 1])
