@@ -1,6 +1,6 @@
 //! Dataset adapters: turn a `[dataset]` table into items with stable ids.
 //!
-//! Every adapter implements [`Dataset`]; [`open`] picks one by `kind` and
+//! Every adapter implements [`Dataset`]; [`load`] picks one by `kind` and
 //! [`Filters`] (`limit`, `ids`, `categories`, `sample`) apply to all of them. A
 //! bad record (a manifest line without an id, an unsafe id) is a [`Problem`]
 //! reported with its file and line while the good items run; a dataset that

@@ -215,8 +215,8 @@ const KEYWORDS: &[(&str, &str)] = &[
 /// Categories drawn from for names no keyword matches.
 const FALLBACK: &[&str] = &["wood", "fabric", "leather", "metal", "plastic"];
 
-/// A material for part `name`: a category from [`KEYWORDS`] (or drawn from
-/// [`FALLBACK`] by the name's hash), then a material of that category drawn
+/// A material for part `name`: a category from `KEYWORDS` (or drawn from
+/// `FALLBACK` by the name's hash), then a material of that category drawn
 /// by the name's hash.
 pub fn pick_material<'l>(library: &'l Library, name: &str, seed: u64) -> Option<&'l Graph> {
     let lower = name.to_lowercase();

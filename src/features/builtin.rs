@@ -98,7 +98,7 @@ impl FeatureExtractor for Builtin {
     }
 
     /// Each layer's blur averages over the mask's pixels only (see
-    /// [`Network::masked_features`]).
+    /// `Network::masked_features`).
     fn masked_features(&self, image: &Planar, mask: &Planar) -> Result<Vec<Planar>, FeatureError> {
         self.net.masked_features(image, mask)
     }

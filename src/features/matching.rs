@@ -268,7 +268,7 @@ pub struct Query {
     pub luminance: f64,
     /// Features of M'_ij * C_ij.
     pub features: Vec<Planar>,
-    /// The local mean colour of C_ij under M'_ij (see [`local_colour`]).
+    /// The local mean colour of C_ij under M'_ij (see `local_colour`).
     pub colour: Planar,
 }
 

@@ -2,11 +2,11 @@
 //! L_gram of the optimisation (eq. 6), behind one trait with a backward pass
 //! (vector-Jacobian product) so losses on features can reach the image.
 //!
-//! Two implementations, both small sequential networks run by [`net`]:
+//! Two implementations, both small sequential networks run by `net`:
 //! [`Builtin`], a fixed-seed multi-scale bank of random filters that needs no
 //! download (random convolutional features describe textures well), and
 //! [`Vgg`], the pretrained VGG16/19 convolution stack read from a user's
-//! weights file. The helpers of [`gram`] turn feature maps into the quantities
+//! weights file. The helpers of [`gram`](mod@gram) turn feature maps into the quantities
 //! the losses compare.
 //!
 //! VGG runs on our own convolution (im2col plus `matrixmultiply`) rather than

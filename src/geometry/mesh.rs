@@ -4,7 +4,7 @@
 //! each triangle carries the index of its material part. Vertices are split
 //! wherever the normal (a crease) or the UV (a seam) is discontinuous, so a
 //! vertex attribute is always safe to interpolate inside a triangle. Meshes come
-//! out of [`super::load`] normalised into the unit box centred at the origin,
+//! out of [`super::load()`] normalised into the unit box centred at the origin,
 //! Y up, with the front facing +Z.
 
 use glam::{Vec2, Vec3};

@@ -1,7 +1,7 @@
 //! Meshes, UV unwrapping, the BVH, cameras and ray casting: everything the
 //! pipeline knows about shape.
 //!
-//! [`load`] reads OBJ/MTL and glTF/GLB files into a segmented, normalised
+//! [`load()`] reads OBJ/MTL and glTF/GLB files into a segmented, normalised
 //! [`Mesh`] (parts from materials, groups or a label file; Smart UV Project for
 //! parts without UVs). [`meshfile`] stores it compactly between stages and
 //! [`summary`] describes it. [`Bvh`], [`Camera`] and [`render`] cast rays:

@@ -3,7 +3,7 @@
 //!
 //! Readers ([`super::obj`], [`super::gltf_mesh`]) only parse; choosing the parts,
 //! normalising, welding, unwrapping and computing normals happen once for every
-//! format in [`super::load`].
+//! format in [`super::load()`].
 
 use glam::{Vec2, Vec3};
 use serde::Serialize;

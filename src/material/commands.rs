@@ -156,7 +156,7 @@ pub fn fit(
 const BENCH_PICK_SIZE: usize = 512;
 
 /// `bench materials`: forward and forward+backward time of the library's
-/// most expensive graph (the slowest forward at [`BENCH_PICK_SIZE`], which
+/// most expensive graph (the slowest forward at `BENCH_PICK_SIZE`, which
 /// is not always the one with the most nodes) at 512^2 and 2048^2: the
 /// median of several runs, with the machine's load average (the bench
 /// machine is shared, so the load says how far to trust the figures), and

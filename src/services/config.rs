@@ -757,7 +757,7 @@ impl BackendConfig {
         self.url().is_some()
     }
 
-    /// The base URL of a network protocol (checked to parse by [`Self::check`]).
+    /// The base URL of a network protocol (checked to parse by `check`).
     pub fn url(&self) -> Option<&str> {
         match self {
             Self::OpenaiChat(c) => Some(&c.url),

@@ -3,7 +3,7 @@
 //! Each variant names the service and says what went wrong in words a user can
 //! act on: the endpoint (method and URL without credentials or query), the HTTP
 //! status, a short excerpt of the body, how many attempts were made. Texts that
-//! come from outside (bodies, transport errors) pass through [`scrub`] first so
+//! come from outside (bodies, transport errors) pass through `scrub` first so
 //! an API key echoed by a server never reaches a log or a report.
 
 use std::path::PathBuf;

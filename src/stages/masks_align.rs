@@ -1,7 +1,7 @@
 //! The `masks.align` stage: the aligned mask M_ij of every part, from the
 //! rendered part mask M_R of the part's view and the Matcher mask M_I
 //! (section 3.4, appendix "Smoothing Matcher Masks"); the work is
-//! [`crate::imaging::align`], parts in parallel.
+//! [`crate::imaging::align()`], parts in parallel.
 //!
 //! Inputs, as `views.select` and `masks.segment` write them:
 //! - `selection` (json): `{"parts": [{"name", "view"}, ...]}`, part k (from 0)

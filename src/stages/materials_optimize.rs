@@ -43,7 +43,7 @@
 //!   `rgb` is a light's fitted linear radiance; the light is the rectangle
 //!   `centre + a edge_u + b edge_v`, `a, b` in `[-1/2, 1/2]`, emitting on the
 //!   side of `edge_u x edge_v`, in the mesh's normalised frame.
-//! - `graphs/<part>.toml`: the fitted graph ([`Graph::to_toml`]), `<part>`
+//! - `graphs/<part>.toml`: the fitted graph ([`crate::material::graph::Graph::to_toml`]), `<part>`
 //!   being the part's name with characters other than letters, digits, `-`
 //!   and `_` replaced by `_` (and `-K` appended, K the part index, when two
 //!   names collide);

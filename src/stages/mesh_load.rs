@@ -1,6 +1,6 @@
 //! The `mesh.load` stage: reads the item's mesh (OBJ/MTL, glTF, GLB) into the
 //! compact mesh file every later stage uses, plus a JSON summary. A thin
-//! wrapper over [`crate::geometry::load`].
+//! wrapper over [`crate::geometry::load()`].
 //!
 //! ```toml
 //! [stage.load]

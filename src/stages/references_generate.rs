@@ -5,7 +5,7 @@
 //! other view is also conditioned on the front reference, so the views agree.
 //! The prompt is the item's prompt plus the positive suffix of `prompts/`,
 //! with the negative prompt of `prompts/`; both are params, so editing them
-//! reruns the stage. The service is a [`Diffusion`] backend (`a1111`,
+//! reruns the stage. The service is a [`crate::services::diffusion::Diffusion`] backend (`a1111`,
 //! `comfyui`) or the labelled offline `synthetic` one, which renders the
 //! item's mesh with hidden library materials and also writes the ground
 //! truth (the `truth` output) that only evaluation and the synthetic matcher

@@ -2,7 +2,7 @@
 //!
 //! Loading is parse, then validate. [`source`] turns each file into a located
 //! tree, follows `extends` (the child's tables merged over the parent's, key by
-//! key) and applies `--set`/`--service` overrides. [`validate`] checks the merged
+//! key) and applies `--set`/`--service` overrides. `validate` checks the merged
 //! tree against the schema and the stage registry and produces a [`Workflow`]:
 //! stages in topological order with resolved params, inputs and services. Every
 //! problem is reported, each with its file, line and column.
