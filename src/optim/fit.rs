@@ -222,6 +222,32 @@ fn score_parts(
     Ok(scores)
 }
 
+/// Sets each fitted part's graph params from its slice of `flat`.
+fn load_params(
+    graphs: &mut [Graph],
+    fitted: &[usize],
+    ranges: &[std::ops::Range<usize>],
+    flat: &[f32],
+) -> Result<(), FitError> {
+    for (&p, range) in fitted.iter().zip(ranges) {
+        graphs[p]
+            .set_params(&flat[range.clone()])
+            .map_err(|e| FitError::Graph {
+                part: p,
+                reason: e.to_string(),
+            })?;
+    }
+    Ok(())
+}
+
+/// RGB light intensities from their logarithms (what Adam moves).
+fn lights_from_log(log_light: &[f32]) -> Vec<[f32; 3]> {
+    log_light
+        .chunks(3)
+        .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
+        .collect()
+}
+
 /// The UV scale of every part, refined from `parts[p].uv_scale`.
 ///
 /// A periodic texture's scale has no wide basin for gradients, so scales are
@@ -393,17 +419,18 @@ pub fn fit(
         .filter(|&p| parts[p].view.is_some())
         .collect();
     let mut graphs: Vec<Graph> = parts.iter().map(|p| p.graph.clone()).collect();
-    let mut params: Vec<Vec<f32>> = graphs.iter().map(Graph::params).collect();
-    let offsets: Vec<usize> = fitted
+    // All fitted parts' params in one vector for Adam; part `fitted[k]`
+    // owns `flat[ranges[k]]`.
+    let mut flat: Vec<f32> = Vec::new();
+    let ranges: Vec<std::ops::Range<usize>> = fitted
         .iter()
-        .scan(0, |at, &p| {
-            let o = *at;
-            *at += params[p].len();
-            Some(o)
+        .map(|&p| {
+            let start = flat.len();
+            flat.extend(graphs[p].params());
+            start..flat.len()
         })
         .collect();
-    let total_params: usize = fitted.iter().map(|&p| params[p].len()).sum();
-    let mut flat: Vec<f32> = fitted.iter().flat_map(|&p| params[p].clone()).collect();
+    let total_params = flat.len();
     let mut log_light: Vec<f32> = initial_radiance
         .iter()
         .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
@@ -430,16 +457,7 @@ pub fn fit(
     let mut best_light = log_light.clone();
     for it in 0..iters.max(1) {
         let t0 = Instant::now();
-        for (k, &p) in fitted.iter().enumerate() {
-            let len = params[p].len();
-            params[p].copy_from_slice(&flat[offsets[k]..offsets[k] + len]);
-            graphs[p]
-                .set_params(&params[p])
-                .map_err(|e| FitError::Graph {
-                    part: p,
-                    reason: e.to_string(),
-                })?;
-        }
+        load_params(&mut graphs, &fitted, &ranges, &flat)?;
         let evaluated: Vec<Option<(Texture, crate::material::graph::Tape)>> = (0..parts.len())
             .map(|p| {
                 parts[p].view.map(|_| {
@@ -456,10 +474,7 @@ pub fn fit(
                 uv_scale,
             })
             .collect();
-        let radiance: Vec<[f32; 3]> = log_light
-            .chunks(3)
-            .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
-            .collect();
+        let radiance = lights_from_log(&log_light);
         let t1 = Instant::now();
         let shaded: Vec<_> = views
             .iter()
@@ -484,6 +499,10 @@ pub fn fit(
             .collect::<Result<Vec<_>, _>>()?;
         let (terms, d_images) = combine(&losses, pairs, &options.weights);
         let t3 = Instant::now();
+        timings.materials += t1 - t0;
+        timings.shading += t2 - t1;
+        timings.losses += t3 - t2;
+        timings.iterations += 1;
         curve.push(&terms);
         let go_on = progress(it, &terms);
         if terms.total < best.1.total {
@@ -493,10 +512,6 @@ pub fn fit(
         }
         if !go_on || (it + 1 >= iters.max(1) && iters > 0) {
             // The last step's result would never be measured.
-            timings.materials += t1 - t0;
-            timings.shading += t2 - t1;
-            timings.losses += t3 - t2;
-            timings.iterations += 1;
             break;
         }
         let mut grads = ShadeGrads {
@@ -516,14 +531,9 @@ pub fn fit(
                 texture.grads_to_maps(buf)
             };
             let g = graphs[p].backward(tape, &map_grads);
-            g_flat[offsets[k]..offsets[k] + g.len()].copy_from_slice(&g);
+            g_flat[ranges[k].clone()].copy_from_slice(&g);
         }
-        let t4 = Instant::now();
-        timings.materials += t1 - t0;
-        timings.shading += t2 - t1;
-        timings.losses += t3 - t2;
-        timings.backward += t4 - t3;
-        timings.iterations += 1;
+        timings.backward += t3.elapsed();
         let lr = options.material_lr * options.schedule.factor(it, iters);
         adam_m.step(&mut flat, &g_flat, lr, Some((0.0, 1.0)));
         if it >= options.material_iters {
@@ -541,22 +551,10 @@ pub fn fit(
             adam_l.step(&mut log_light, &g_log, lr, Some((-20.0, 20.0)));
         }
     }
-    for (k, &p) in fitted.iter().enumerate() {
-        let len = params[p].len();
-        params[p].copy_from_slice(&best_params[offsets[k]..offsets[k] + len]);
-        graphs[p]
-            .set_params(&params[p])
-            .map_err(|e| FitError::Graph {
-                part: p,
-                reason: e.to_string(),
-            })?;
-    }
+    load_params(&mut graphs, &fitted, &ranges, &best_params)?;
     Ok(FitResult {
         graphs,
-        radiance: best_light
-            .chunks(3)
-            .map(|c| [c[0].exp(), c[1].exp(), c[2].exp()])
-            .collect(),
+        radiance: lights_from_log(&best_light),
         uv_scales,
         curve,
         best_iteration: best.0,

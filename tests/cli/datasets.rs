@@ -22,20 +22,7 @@ use std::path::{Path, PathBuf};
 
 use serde_json::{Value, json};
 
-use crate::support::{Project, Run};
-
-/// `shared/data/sweethome3d/blendswap-cc-0` (or under `TEXPRO_TEST_DATA`).
-fn furniture() -> PathBuf {
-    let relative = "sweethome3d/blendswap-cc-0";
-    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
-        return PathBuf::from(dir).join(relative);
-    }
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .ancestors()
-        .map(|a| a.join("shared/data").join(relative))
-        .find(|p| p.is_dir())
-        .expect("test data `shared/data/sweethome3d` not found; set TEXPRO_TEST_DATA")
-}
+use crate::support::{Project, Run, sweethome3d as furniture};
 
 /// The OBJ of a furniture model, e.g. `table` -> `.../table/table.obj`.
 fn obj_of(model: &str) -> PathBuf {

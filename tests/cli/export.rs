@@ -10,20 +10,7 @@ use texpro_flow::export::{ExportOptions, ExportReport, Formats, export_model};
 use texpro_flow::geometry::{LoadOptions, load};
 use texpro_flow::material::library::Library;
 
-use crate::support::BIN;
-
-/// `shared/data/sweethome3d/blendswap-cc-0` (or under `TEXPRO_TEST_DATA`).
-fn sweethome3d() -> PathBuf {
-    let relative = "sweethome3d/blendswap-cc-0";
-    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
-        return PathBuf::from(dir).join(relative);
-    }
-    Path::new(env!("CARGO_MANIFEST_DIR"))
-        .ancestors()
-        .map(|a| a.join("shared/data").join(relative))
-        .find(|p| p.is_dir())
-        .expect("test data `shared/data/sweethome3d` not found; set TEXPRO_TEST_DATA")
-}
+use crate::support::{BIN, sweethome3d};
 
 /// Exports the Sweet Home 3D table (wood top, metal feet) at `size`.
 fn export_table(dir: &Path, size: usize) -> ExportReport {

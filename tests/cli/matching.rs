@@ -4,21 +4,8 @@
 //! Views, exemplars, rectangles and categories are cut down so the run stays
 //! well under a minute in the dev profile.
 
-use super::support::Project;
+use super::support::{Project, sweethome3d};
 use std::collections::HashMap;
-
-/// The shared Sweet Home 3D models (`TEXPRO_TEST_DATA` or `shared/data` above the crate).
-fn sweethome3d() -> std::path::PathBuf {
-    let relative = "sweethome3d/blendswap-cc-0";
-    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
-        return std::path::PathBuf::from(dir).join(relative);
-    }
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .ancestors()
-        .map(|a| a.join("shared/data").join(relative))
-        .find(|p| p.is_dir())
-        .expect("shared/data/sweethome3d (or set TEXPRO_TEST_DATA)")
-}
 
 /// The models and the object names the agent's prompt gets.
 const MODELS: [(&str, &str); 7] = [

@@ -9,7 +9,7 @@ use std::path::Path;
 use base64::Engine as _;
 use base64::engine::general_purpose::STANDARD;
 
-use crate::support::{Project, tree};
+use crate::support::{Project, sweethome3d, tree};
 
 const SECRET: &str = "sk-texpro-test-SECRET-5f1e9a77c0d2";
 const KEY_VAR: &str = "TEXPRO_TEST_DIFFUSION_KEY";
@@ -236,19 +236,6 @@ fn the_api_key_never_reaches_the_cache_the_outputs_or_the_logs() {
         "{}",
         plan.stdout()
     );
-}
-
-/// The shared Sweet Home 3D models (`TEXPRO_TEST_DATA` or `shared/data` above the crate).
-fn sweethome3d() -> std::path::PathBuf {
-    let relative = "sweethome3d/blendswap-cc-0";
-    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
-        return std::path::PathBuf::from(dir).join(relative);
-    }
-    std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
-        .ancestors()
-        .map(|a| a.join("shared/data").join(relative))
-        .find(|p| p.is_dir())
-        .expect("shared/data/sweethome3d (or set TEXPRO_TEST_DATA)")
 }
 
 #[test]

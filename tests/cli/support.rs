@@ -100,6 +100,20 @@ impl Project {
     }
 }
 
+/// The shared Sweet Home 3D furniture, `shared/data/sweethome3d/blendswap-cc-0`
+/// beside the checkout (or under `TEXPRO_TEST_DATA`).
+pub fn sweethome3d() -> PathBuf {
+    let relative = "sweethome3d/blendswap-cc-0";
+    if let Some(dir) = std::env::var_os("TEXPRO_TEST_DATA") {
+        return PathBuf::from(dir).join(relative);
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .ancestors()
+        .map(|a| a.join("shared/data").join(relative))
+        .find(|p| p.is_dir())
+        .expect("test data `shared/data/sweethome3d` not found; set TEXPRO_TEST_DATA")
+}
+
 /// Every regular file under `dir`, with its bytes, sorted by relative path.
 pub fn tree(dir: &Path) -> Vec<(String, Vec<u8>)> {
     fn walk(base: &Path, dir: &Path, out: &mut Vec<(String, Vec<u8>)>) {

@@ -4,7 +4,7 @@
 //!
 //! Directions: Y up; the map's top row is straight up, its centre column
 //! looks along -Z (north, the way the front camera looks), and longitude
-//! grows towards +X (east). `rotation` turns the map about +Y.
+//! grows towards +X (east). [`Environment::rotated`] turns the map about +Y.
 //!
 //! The map is piecewise constant per texel, and so is the sampling density in
 //! texel space: texel `(i, j)` is chosen with probability proportional to its
@@ -56,9 +56,8 @@ pub struct Environment {
     width: usize,
     height: usize,
     texels: Vec<Vec3>,
-    /// Radians about +Y.
-    rotation: f32,
-    /// `rotation.sin_cos()`, kept: every sample turns a direction.
+    /// Sine and cosine of the map's turn about +Y (every sample turns a
+    /// direction, so they are kept rather than the angle).
     rotation_sin_cos: (f32, f32),
     /// Probability of each texel (empty when the map is dark).
     prob: Vec<f32>,
@@ -77,7 +76,6 @@ impl Environment {
             width,
             height,
             texels,
-            rotation: 0.0,
             rotation_sin_cos: (0.0, 1.0),
             prob: Vec::new(),
             alias: Vec::new(),
@@ -149,8 +147,7 @@ impl Environment {
 
     /// The same map turned by `degrees` about +Y (counter-clockwise seen from above).
     pub fn rotated(mut self, degrees: f32) -> Self {
-        self.rotation = degrees.to_radians();
-        self.rotation_sin_cos = self.rotation.sin_cos();
+        self.rotation_sin_cos = degrees.to_radians().sin_cos();
         self
     }
 
@@ -208,8 +205,7 @@ impl Environment {
             return;
         }
         self.prob = weights.iter().map(|&x| (x / total) as f32).collect();
-        let (keep, alias) = alias_table(&weights, total);
-        self.alias = keep.into_iter().zip(alias).collect();
+        self.alias = alias_table(&weights, total);
     }
 
     /// Whether the map has any light to sample.
@@ -293,7 +289,7 @@ impl Environment {
 /// Walker's alias table (Vose's construction) for the distribution
 /// `weights / total`: per slot, the probability of keeping it and the slot
 /// that takes the rest.
-fn alias_table(weights: &[f64], total: f64) -> (Vec<f32>, Vec<u32>) {
+fn alias_table(weights: &[f64], total: f64) -> Vec<(f32, u32)> {
     let n = weights.len();
     let mut scaled: Vec<f64> = weights.iter().map(|&x| x * n as f64 / total).collect();
     let mut keep = vec![1.0f32; n];
@@ -313,7 +309,7 @@ fn alias_table(weights: &[f64], total: f64) -> (Vec<f32>, Vec<u32>) {
     for k in small.into_iter().chain(large) {
         keep[k] = 1.0;
     }
-    (keep, alias)
+    keep.into_iter().zip(alias).collect()
 }
 
 /// The local direction at map coordinates `(u, v)` in `[0, 1]^2`.
@@ -414,13 +410,13 @@ mod tests {
     fn the_alias_table_draws_each_slot_with_its_probability() {
         let weights = [1.0, 0.0, 2.0, 3.0, 0.25, 4.0, 0.0, 9.75];
         let total: f64 = weights.iter().sum();
-        let (keep, alias) = alias_table(&weights, total);
+        let table = alias_table(&weights, total);
         // Exact: each slot's own share plus what other slots hand it.
         let n = weights.len();
         let mut exact = vec![0.0f64; n];
-        for k in 0..n {
-            exact[k] += f64::from(keep[k]) / n as f64;
-            exact[alias[k] as usize] += f64::from(1.0 - keep[k]) / n as f64;
+        for (k, &(keep, alias)) in table.iter().enumerate() {
+            exact[k] += f64::from(keep) / n as f64;
+            exact[alias as usize] += f64::from(1.0 - keep) / n as f64;
         }
         for (k, w) in weights.iter().enumerate() {
             assert!(
