@@ -99,6 +99,10 @@ fn stage_count(status: &serde_json::Value, stage: &str, what: &str) -> u64 {
     status["stages"][stage][what].as_u64().unwrap_or(0)
 }
 
+/// How long `status` must stay the same before [`check_status_mid_run`]
+/// reads it as the held item waiting alone.
+const SETTLED: Duration = Duration::from_millis(1500);
+
 /// Items of the other shards than the held item's: they can all finish while
 /// it waits.
 fn items_beside_the_held_shard() -> u64 {
@@ -108,16 +112,29 @@ fn items_beside_the_held_shard() -> u64 {
         .count() as u64
 }
 
-/// Polls `status` until the held item is the only `each` still running and
-/// the other shards are done; checks what it shows then, and opens the gate.
+/// Polls `status` until the held item is the only `each` still running, the
+/// other shards are done and nothing has moved for [`SETTLED`] (a task may run
+/// items side by side, so the held shard's other items can still be passing
+/// through `running` one after another); checks what it shows then, and opens
+/// the gate.
 fn check_status_mid_run(project: &Project, deadline: Duration, alive: &mut dyn FnMut() -> bool) {
     let beside = items_beside_the_held_shard();
     let start = Instant::now();
+    let mut settled: Option<(u64, Instant)> = None;
     let seen = loop {
         let now = status(project);
-        if stage_count(&now, "each", "running") == 1 && stage_count(&now, "each", "done") >= beside
-        {
-            break now;
+        let done = stage_count(&now, "each", "done");
+        if stage_count(&now, "each", "running") == 1 && done >= beside {
+            match settled {
+                Some((before, since)) if before == done => {
+                    if since.elapsed() >= SETTLED {
+                        break now;
+                    }
+                }
+                _ => settled = Some((done, Instant::now())),
+            }
+        } else {
+            settled = None;
         }
         assert!(
             start.elapsed() < deadline,
