@@ -13,6 +13,13 @@
 //! agent's answer. The argmin is the part's initial material, and its best
 //! scale sets the initial texture scale.
 //!
+//! An exemplar may show several tiles of its material ([`Exemplar::with_tiles`];
+//! `library.exemplars` renders four): parts show one to four tiles across, and
+//! on a one-tile exemplar even the largest rectangle shows at most one, so no
+//! rectangle would have the texture frequency of most parts. Scales stay in
+//! rendered pixels; the reported best scale counts tiles (see
+//! [`Candidate::best_scale`]).
+//!
 //! Two readings of the paper are fixed here: the crop is masked like the
 //! rectangles (pixels of other parts in the box would otherwise count against
 //! every material alike, but not equally), and a rectangle larger than the
@@ -174,6 +181,8 @@ pub struct Exemplar {
     pub category: String,
     /// The rendering and its halvings: `levels[0]` is the full image.
     levels: Vec<Planar>,
+    /// Repeats of the material's unit square across the rendering.
+    tiles: u32,
 }
 
 impl Exemplar {
@@ -194,7 +203,21 @@ impl Exemplar {
             material: material.into(),
             category: category.into(),
             levels,
+            tiles: 1,
         }
+    }
+
+    /// The same exemplar, known to show `tiles` x `tiles` repeats of the
+    /// material (at least 1): the scale reported for it counts tiles, not
+    /// rendered pixels (see [`Candidate::best_scale`]).
+    pub fn with_tiles(mut self, tiles: u32) -> Self {
+        self.tiles = tiles.max(1);
+        self
+    }
+
+    /// Repeats of the material's unit square across the rendering.
+    pub fn tiles(&self) -> u32 {
+        self.tiles
     }
 
     /// The exemplar with the fall-off of the exemplar renderer's point light
@@ -205,6 +228,7 @@ impl Exemplar {
             self.category.clone(),
             flatten_point_light(self.image()),
         )
+        .with_tiles(self.tiles)
     }
 
     /// The full-resolution rendering.
@@ -287,7 +311,10 @@ pub struct Candidate {
     pub loss: f64,
     /// The mean loss at each scale, in the order of `MatchParams::scales`.
     pub scale_losses: Vec<f64>,
-    /// The scale with the lowest mean loss.
+    /// The scale with the lowest mean loss, in pixels of a one-tile exemplar
+    /// of the same size: the rectangle's side times the exemplar's tiles, so
+    /// that `best_scale / side` is how many tiles the part's box spans
+    /// whatever the exemplar shows (what [`crate::optim::uv_scale`] reads).
     pub best_scale: u32,
 }
 
@@ -702,7 +729,7 @@ pub fn match_part(
                 rank,
                 raw_loss,
                 loss: params.alpha.powi(rank as i32 - 1) * raw_loss,
-                best_scale: params.scales[best],
+                best_scale: params.scales[best] * e.tiles,
                 scale_losses,
             })
         })
@@ -813,6 +840,55 @@ mod tests {
             if truth.material.contains("stripes") || truth.material == "diagonal" {
                 assert_eq!(best.best_scale, 256, "case {i}: {:?}", best.scale_losses);
             }
+        }
+    }
+
+    /// `tile` repeated `tiles` x `tiles` times.
+    fn repeat(tile: &Planar, tiles: usize) -> Planar {
+        let (w, h) = (tile.width, tile.height);
+        Planar::from_fn(3, w * tiles, h * tiles, |c, x, y| {
+            tile.data[(c * h + y % h) * w + x % w]
+        })
+    }
+
+    #[test]
+    fn a_multi_tile_exemplar_finds_the_tiles_a_part_spans() {
+        // One tile of eight stripes: the stripe frequency in the reference
+        // tells how many tiles its box spans.
+        let tile = Planar::from_fn(3, 64, 64, |c, x, _| {
+            let t = x as f32 * std::f32::consts::TAU / 8.0;
+            [0.7, 0.5, 0.3][c] * (0.5 + 0.4 * t.sin())
+        });
+        let tiles = 4;
+        let lib = vec![
+            Exemplar::new("banded", "fabric", repeat(&tile, tiles)).with_tiles(tiles as u32),
+            Exemplar::new("checker", "tiles", checker(16, [0.7, 0.5, 0.3])),
+        ];
+        assert_eq!((lib[0].tiles(), lib[1].tiles()), (4, 1));
+        let params = MatchParams {
+            rectangles: 2,
+            scales: vec![64, 128, 256],
+            alpha: 1.0,
+            ..MatchParams::default()
+        };
+        let side = lib[0].image().width as u32;
+        for spanned in [1u32, 2, 4] {
+            // The box spans `spanned` tiles: 64 exemplar pixels per tile.
+            let (img, mask) = reference(lib[0].image(), (64 * spanned) as f32);
+            let query = prepare_query(&img, &mask, &Builtin::new(), &params).unwrap();
+            let result = match_part(
+                &query,
+                &lib,
+                &categories(&["fabric", "tiles"]),
+                &Builtin::new(),
+                &params,
+                3,
+            )
+            .unwrap();
+            let best = result.best().unwrap();
+            assert_eq!(best.material, "banded", "{:#?}", result.candidates);
+            // Reported in pixels of a one-tile exemplar: scale / side = tiles spanned.
+            assert_eq!(best.best_scale, spanned * side, "{:?}", best.scale_losses);
         }
     }
 

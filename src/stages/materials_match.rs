@@ -15,7 +15,10 @@
 //!
 //! Output `matches` (json): `{"features", "parts": [{"name", "material",
 //! "category", "loss", "scale", "source", "candidates": [{"material",
-//! "category", "rank", "loss", "raw_loss", "scale"}]}]}`. A part that no view
+//! "category", "rank", "loss", "raw_loss", "scale"}]}]}`. A `scale` is the
+//! winning rectangle's longer side in pixels of a one-tile exemplar of the
+//! same size (the rectangle's pixels times the exemplar's `tiles`), so that
+//! scale / exemplar side is how many tiles the part's box spans. A part that no view
 //! shows gets the first library material of its first category (or of the
 //! library), with `"source": "unseen"` and no loss.
 //!
@@ -136,12 +139,19 @@ struct ExemplarEntry {
     name: String,
     category: String,
     file: String,
+    /// Repeats of the material across the exemplar (older indexes: one).
+    #[serde(default = "one")]
+    tiles: u32,
+}
+
+fn one() -> u32 {
+    1
 }
 
 /// Reads a rendered library folder (see the module docs).
 pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
     let index = dir.join("index.json");
-    let mut entries: Vec<(String, String, PathBuf)> = Vec::new();
+    let mut entries: Vec<(String, String, PathBuf, u32)> = Vec::new();
     if index.is_file() {
         let text = std::fs::read_to_string(&index)
             .map_err(|e| StageError::input(format!("cannot read `{}`: {e}", index.display())))?;
@@ -154,7 +164,7 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
         let (ExemplarIndex::List(list) | ExemplarIndex::Object { materials: list }) = parsed;
         entries.extend(
             list.into_iter()
-                .map(|m| (m.name, m.category, dir.join(m.file))),
+                .map(|m| (m.name, m.category, dir.join(m.file), m.tiles)),
         );
     } else {
         let read = |d: &Path| {
@@ -177,7 +187,7 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
                         .file_name()
                         .map(|s| s.to_string_lossy().into_owned())
                         .unwrap_or_default();
-                    entries.push((name, cat, file));
+                    entries.push((name, cat, file, 1));
                 }
             }
         }
@@ -191,13 +201,13 @@ pub(crate) fn read_exemplars(dir: &Path) -> Result<Vec<Exemplar>, StageError> {
     }
     entries
         .into_iter()
-        .map(|(material, category, path)| {
+        .map(|(material, category, path, tiles)| {
             let image = image::open(&path)
                 .map_err(|e| {
                     StageError::input(format!("cannot read exemplar `{}`: {e}", path.display()))
                 })?
                 .to_rgb8();
-            Ok(Exemplar::new(material, category, Planar::from_rgb(&image)))
+            Ok(Exemplar::new(material, category, Planar::from_rgb(&image)).with_tiles(tiles))
         })
         .collect()
 }
@@ -296,7 +306,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
@@ -541,6 +551,7 @@ pub(crate) mod tests {
         let params = LibraryExemplarsParams {
             size: 32,
             categories: vec!["wood".into(), "metal".into()],
+            ..Default::default()
         };
         run_stage::<LibraryExemplars>(&params, &[], dir.path(), None, None).unwrap();
         let lib = read_exemplars(&dir.path().join("exemplars")).unwrap();
@@ -552,6 +563,10 @@ pub(crate) mod tests {
         assert!(
             lib.iter()
                 .all(|e| e.image().width == 32 && e.image().channels == 3)
+        );
+        assert!(
+            lib.iter()
+                .all(|e| e.tiles() == super::super::library_exemplars::DEFAULT_TILES)
         );
     }
 

@@ -125,9 +125,14 @@ fn the_seven_furniture_models_get_an_initial_material_per_part_and_rerun_cached(
     let again = project.run(&["run", "wf.toml", "--json"]).success();
     assert_eq!(again.counts(), (0, stages, 0, 0), "{}", again.stdout());
 
-    let library: HashMap<String, String> = shown(&project, "exemplars", None, "exemplars")
-        .as_array()
-        .unwrap()
+    let index = shown(&project, "exemplars", None, "exemplars");
+    let index = index.as_array().unwrap();
+    // Scales count tiles: a rectangle of 16, 32 or 64 pixels on an exemplar of
+    // `tiles` tiles is reported as that many pixels of a one-tile exemplar.
+    let tiles = index[0]["tiles"].as_u64().unwrap();
+    assert!(index.iter().all(|m| m["tiles"] == tiles));
+    let scales = [16, 32, 64].map(|s| s * tiles);
+    let library: HashMap<String, String> = index
         .iter()
         .map(|m| {
             (
@@ -161,7 +166,7 @@ fn the_seven_furniture_models_get_an_initial_material_per_part_and_rerun_cached(
                 "{model}: {part:#}"
             );
             assert!(
-                [16, 32, 64].contains(&part["scale"].as_u64().unwrap_or_default()),
+                scales.contains(&part["scale"].as_u64().unwrap_or_default()),
                 "{model}: {part:#}"
             );
             let candidates = part["candidates"].as_array().unwrap();
