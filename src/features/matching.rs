@@ -70,6 +70,18 @@ pub const DEFAULT_WORK_SIZE: usize = 128;
 /// (top-1 39% / top-3 78% against 43% / 80% for one stop, 87 parts).
 pub const DEFAULT_EXPOSURE_RANGE: f64 = 2.0;
 
+/// Radius of the window feature maps are averaged over before they are
+/// compared ([`MatchParams::feature_window`]). Eq. 1 compares a crop with a
+/// rectangle placed at random, pixel by pixel, so a texture with structure
+/// wider than the features' receptive field (tiles, bricks, planks, veins)
+/// differs from itself at another phase by its own spatial variance, and a
+/// featureless material of the same mean colour beats it. Averaging the maps
+/// over a window keeps their local statistics and drops the phase. Off by
+/// default: on the synthetic Sweet Home 3D references (seeds 0-2, 87 parts)
+/// a radius of 4 measured the same as none and 8 a point or two worse, the
+/// built-in extractor's own 17-pixel windows already doing most of it.
+pub const DEFAULT_FEATURE_WINDOW: usize = 0;
+
 /// The display gamma of the exemplars (that of the exemplar renderer), used to
 /// move exposure in linear light.
 const GAMMA: f32 = 2.2;
@@ -107,6 +119,10 @@ pub struct MatchParams {
     /// Weight of the colour term: the local mean colour of the part against
     /// the rectangle's, as one more layer of eq. 1's sum (0: off).
     pub colour_weight: f64,
+    /// Radius, in each layer's pixels, of a window over which every feature
+    /// map is averaged (over the part's pixels) before eq. 1's differences
+    /// (0: off). See [`DEFAULT_FEATURE_WINDOW`].
+    pub feature_window: usize,
 }
 
 /// The normalisation of eq. 1's feature maps ("normalized VGG feature map";
@@ -137,6 +153,7 @@ impl Default for MatchParams {
             masked_pooling: true,
             normalisation: Normalisation::Layer,
             colour_weight: 0.0,
+            feature_window: DEFAULT_FEATURE_WINDOW,
         }
     }
 }
@@ -430,11 +447,23 @@ fn part_features(
     extractor: &dyn FeatureExtractor,
     params: &MatchParams,
 ) -> Result<Vec<Planar>, MatchError> {
-    Ok(if params.masked_pooling {
+    let features = if params.masked_pooling {
         extractor.masked_features(image, mask)?
     } else {
         extractor.features(&image.masked(mask).map_err(|_| MatchError::EmptyMask)?)?
-    })
+    };
+    if params.feature_window == 0 {
+        return Ok(features);
+    }
+    features
+        .into_iter()
+        .map(|f| {
+            let m = mask
+                .resize(f.width, f.height)
+                .map_err(|_| MatchError::EmptyMask)?;
+            Ok(window_mean(&f, &m, params.feature_window))
+        })
+        .collect()
 }
 
 /// Radius, in working pixels, of the window of [`local_colour`]: that of
@@ -446,40 +475,52 @@ const COLOUR_RADIUS: usize = 8;
 /// each pixel: what a texture looks like from a step back, its colour and
 /// brightness without its detail.
 fn local_colour(image: &Planar, mask: &Planar) -> Planar {
+    window_mean(image, mask, COLOUR_RADIUS)
+}
+
+/// Each channel of `image` averaged, weighted by `mask` (of the same size),
+/// over the `(2 radius + 1)^2` window around each pixel (clipped at the
+/// edges); 0 where the window holds no weight. Box sums are separable, so
+/// running sums make it linear in the pixels whatever the radius.
+fn window_mean(image: &Planar, mask: &Planar, radius: usize) -> Planar {
     let (w, h) = (image.width, image.height);
     let n = w * h;
-    let r = COLOUR_RADIUS as isize;
-    let mut out = Planar::zeros(3, w, h);
-    // Sums of the masked pixels along rows, then along columns of those.
-    let mut rows = vec![0.0f64; 4 * n];
-    for y in 0..h {
-        for x in 0..w {
-            let (lo, hi) = (
-                (x as isize - r).max(0) as usize,
-                (x as isize + r).min(w as isize - 1) as usize,
-            );
-            for xx in lo..=hi {
-                let m = f64::from(mask.data[y * w + xx]);
-                for c in 0..3 {
-                    rows[c * n + y * w + x] += m * f64::from(image.data[c * n + y * w + xx]);
-                }
-                rows[3 * n + y * w + x] += m;
-            }
+    // Sums over [i - r, i + r] of a line of `len` values `at(i)`, clipped.
+    let box_line = |len: usize, at: &dyn Fn(usize) -> f64, out: &mut dyn FnMut(usize, f64)| {
+        let mut prefix = Vec::with_capacity(len + 1);
+        prefix.push(0.0f64);
+        for i in 0..len {
+            prefix.push(prefix[i] + at(i));
         }
-    }
-    for y in 0..h {
-        let (lo, hi) = (
-            (y as isize - r).max(0) as usize,
-            (y as isize + r).min(h as isize - 1) as usize,
-        );
+        for i in 0..len {
+            let (lo, hi) = (i.saturating_sub(radius), (i + radius + 1).min(len));
+            out(i, prefix[hi] - prefix[lo]);
+        }
+    };
+    let box2d = |values: &[f64]| {
+        let mut rows = vec![0.0f64; n];
+        for y in 0..h {
+            box_line(w, &|x| values[y * w + x], &mut |x, v| rows[y * w + x] = v);
+        }
+        let mut out = vec![0.0f64; n];
         for x in 0..w {
-            let weight: f64 = (lo..=hi).map(|yy| rows[3 * n + yy * w + x]).sum();
-            if weight <= 1e-9 {
-                continue;
-            }
-            for c in 0..3 {
-                let sum: f64 = (lo..=hi).map(|yy| rows[c * n + yy * w + x]).sum();
-                out.data[c * n + y * w + x] = (sum / weight) as f32;
+            box_line(h, &|y| rows[y * w + x], &mut |y, v| out[y * w + x] = v);
+        }
+        out
+    };
+    let weights: Vec<f64> = mask.data[..n].iter().map(|&m| f64::from(m)).collect();
+    let weight = box2d(&weights);
+    let mut out = Planar::zeros(image.channels, w, h);
+    for c in 0..image.channels {
+        let plane = &image.data[c * n..(c + 1) * n];
+        let weighted: Vec<f64> = plane
+            .iter()
+            .zip(&weights)
+            .map(|(&v, &m)| f64::from(v) * m)
+            .collect();
+        for (i, sum) in box2d(&weighted).into_iter().enumerate() {
+            if weight[i] > 1e-9 {
+                out.data[c * n + i] = (sum / weight[i]) as f32;
             }
         }
     }
@@ -1065,6 +1106,66 @@ mod tests {
         // The mean linear value stays.
         let mean = |p: &Planar| p.data.iter().map(|&v| f64::from(to_linear(v))).sum::<f64>();
         assert!((mean(&flat) / mean(&image) - 1.0).abs() < 0.03);
+    }
+
+    #[test]
+    fn window_means_match_brute_force() {
+        let image = Planar::from_fn(2, 13, 9, |c, x, y| {
+            ((x * 31 + y * 17 + c * 7) % 11) as f32 / 10.0
+        });
+        let mask = Planar::from_fn(1, 13, 9, |_, x, y| ((x * 7 + y * 3) % 4) as f32 / 3.0);
+        let r = 3usize;
+        let fast = window_mean(&image, &mask, r);
+        for (c, x, y) in [(0usize, 0usize, 0usize), (1, 6, 4), (0, 12, 8), (1, 2, 7)] {
+            let (mut sum, mut weight) = (0.0f64, 0.0f64);
+            for yy in y.saturating_sub(r)..=(y + r).min(8) {
+                for xx in x.saturating_sub(r)..=(x + r).min(12) {
+                    let m = f64::from(mask.data[yy * 13 + xx]);
+                    sum += m * f64::from(image.data[(c * 9 + yy) * 13 + xx]);
+                    weight += m;
+                }
+            }
+            let v = fast.data[(c * 9 + y) * 13 + x];
+            assert!(
+                (f64::from(v) - sum / weight).abs() < 1e-5,
+                "({c}, {x}, {y}) {v}"
+            );
+        }
+    }
+
+    #[test]
+    fn feature_windows_keep_a_structured_texture_ahead_of_its_flat_mean() {
+        // Cells wider than the features' windows: at a random phase the
+        // checker differs from itself by its own spatial variance.
+        let checkered = checker(64, [0.8, 0.6, 0.4]);
+        let flat = Planar::from_fn(3, 256, 256, |c, _, _| [0.8, 0.6, 0.4][c] * 0.55);
+        let lib = vec![
+            Exemplar::new("checker", "tiles", checkered.clone()),
+            Exemplar::new("flat", "tiles", flat),
+        ];
+        let ratio = |window: usize| {
+            let params = MatchParams {
+                rectangles: 4,
+                scales: vec![256],
+                feature_window: window,
+                ..MatchParams::default()
+            };
+            let (img, mask) = reference(&checkered, 256.0);
+            let query = prepare_query(&img, &mask, &Builtin::new(), &params).unwrap();
+            let tiles = categories(&["tiles"]);
+            let result = match_part(&query, &lib, &tiles, &Builtin::new(), &params, 11).unwrap();
+            let loss = |m: &str| {
+                result
+                    .candidates
+                    .iter()
+                    .find(|c| c.material == m)
+                    .unwrap()
+                    .loss
+            };
+            loss("checker") / loss("flat")
+        };
+        let (without, with) = (ratio(0), ratio(4));
+        assert!(with < 1.0 && with < without, "{without} -> {with}");
     }
 
     #[test]

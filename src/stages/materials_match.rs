@@ -68,6 +68,8 @@ crate::stage_params! {
         pub normalisation: matching::Normalisation = matching::Normalisation::Layer,
         /// Weight of the local-mean-colour term added to eq. 1's layers (0: off).
         pub colour_weight: f64 = 0.0,
+        /// Radius, in each layer's pixels, over which feature maps are averaged before they are compared (0: off).
+        pub feature_window: usize = matching::DEFAULT_FEATURE_WINDOW,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
     }
@@ -85,6 +87,7 @@ impl MaterialsMatchParams {
             masked_pooling: self.masked_pooling,
             normalisation: self.normalisation,
             colour_weight: self.colour_weight,
+            feature_window: self.feature_window,
         }
     }
 }
