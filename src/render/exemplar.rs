@@ -14,7 +14,7 @@
 //! F  = F0 + (1 - F0) (1 - v.h)^5,           F0 = 0.04 (1 - m) + a m
 //! G  = G1(n.l) G1(n.v),  G1(x) = x / (x (1 - k) + k),  k = alpha / 2
 //! f  = (1 - m) a / pi + D F G / (4 (n.l) (n.v))
-//! L  = f I (n.l) / |light - p|^2
+//! L  = f I (n.l) / |light - p|^2 + E ((1 - m) (a + 0.04) + m a)
 //! T  = L                                  for L <= K
 //!      K + (1 - K) s / (1 + s),  s = (L - K) / (1 - K)    above
 //! px = T^(1/2.2)
@@ -28,6 +28,13 @@
 //! smoothly towards 1 instead of clipping, so highlights keep their shape and
 //! every pixel keeps a gradient for the fits. Below the knee the render is
 //! DiffMat's exactly.
+//!
+//! An optional uniform environment of radiance `E` (`ambient`, 0 by default,
+//! which is DiffMat's render) adds about what such an environment reflects
+//! whatever the normal and roughness: the diffuse albedo plus F0. Under the
+//! point light alone a metal is black but for the highlight at the centre;
+//! with it, metals and glossy materials show their colour, as they do in a
+//! room.
 //!
 //! The adjoint differentiates this per pixel in forward mode (a dual number
 //! carrying the 8 partials w.r.t. base colour, normal, roughness and
@@ -48,6 +55,9 @@ pub struct ExemplarLight {
     pub light_position: [f32; 3],
     /// Radiant intensity of the light per RGB channel.
     pub intensity: [f32; 3],
+    /// Radiance `E` of a uniform environment added to the light (see the
+    /// module docs), relative to a white diffuse plane's; 0 is DiffMat's.
+    pub ambient: f32,
 }
 
 /// Light intensity of the default exemplar: a white albedo (0.8 linear) at
@@ -68,6 +78,7 @@ impl Default for ExemplarLight {
             camera_height: 25.0,
             light_position: [0.0, 0.0, 25.0],
             intensity: [DEFAULT_INTENSITY; 3],
+            ambient: 0.0,
         }
     }
 }
@@ -220,9 +231,15 @@ fn shade<T: Scalar>(
     let (v, _) = unit([cam[0] - p[0], cam[1] - p[1], cam[2] - p[2]]);
     let (h, _) = unit([l[0] + v[0], l[1] + v[1], l[2] + v[2]]);
     let dot = |a: [T; 3], b: [f32; 3]| a[0] * T::c(b[0]) + a[1] * T::c(b[1]) + a[2] * T::c(b[2]);
+    let one = T::c(1.0);
+    let albedo = bc.map(|b| b.powf(GAMMA));
+    let ambient = |c: usize| {
+        let reflected = (one - metal) * (albedo[c] + T::c(F0_DIELECTRIC)) + albedo[c] * metal;
+        reflected * T::c(light.ambient)
+    };
     let nl = dot(n, l);
     if nl.val() <= 0.0 {
-        return [T::c(0.0); 3];
+        return std::array::from_fn(ambient);
     }
     let nl = at_least(nl, EPS);
     let nv = at_least(dot(n, v), EPS);
@@ -230,7 +247,6 @@ fn shade<T: Scalar>(
     let vh = (v[0] * h[0] + v[1] * h[1] + v[2] * h[2]).max(0.0);
     let alpha = at_least(rough * rough, EPS);
     let a2 = alpha * alpha;
-    let one = T::c(1.0);
     let den = nh * nh * (a2 - one) + one;
     let d = a2 / (T::c(std::f32::consts::PI) * den * den);
     let k = alpha * T::c(0.5);
@@ -240,11 +256,10 @@ fn shade<T: Scalar>(
     let spec_common = d * g / (T::c(4.0) * nl * nv);
     let irr = nl / T::c(dist2);
     std::array::from_fn(|c| {
-        let albedo = bc[c].powf(GAMMA);
-        let f0 = T::c(F0_DIELECTRIC) * (one - metal) + albedo * metal;
+        let f0 = T::c(F0_DIELECTRIC) * (one - metal) + albedo[c] * metal;
         let f = f0 + (one - f0) * T::c(fw);
-        let diffuse = (one - metal) * albedo / T::c(std::f32::consts::PI);
-        (diffuse + f * spec_common) * irr * T::c(light.intensity[c])
+        let diffuse = (one - metal) * albedo[c] / T::c(std::f32::consts::PI);
+        (diffuse + f * spec_common) * irr * T::c(light.intensity[c]) + ambient(c)
     })
 }
 
@@ -411,13 +426,40 @@ mod tests {
     }
 
     #[test]
+    fn the_ambient_term_shows_a_metal_in_its_colour() {
+        // A metal facing away from the light (normal down) gets nothing from
+        // the point light, so what it shows is the environment alone: its
+        // linear albedo times `ambient`, through the display curve.
+        let n = 2;
+        let mut maps = random_maps(n, &mut Rng::new(3));
+        maps.basecolor = Image::filled(n, &[0.5, 0.6, 0.7]);
+        maps.normal = Image::filled(n, &[0.0, 0.0, -1.0]);
+        maps.metallic = Image::filled(n, &[1.0]);
+        let dark = render_exemplar(&maps, &ExemplarLight::default());
+        assert!(dark.data.iter().all(|&v| v == 0.0), "{:?}", dark.data);
+        let light = ExemplarLight {
+            ambient: 0.5,
+            ..Default::default()
+        };
+        let lit = render_exemplar(&maps, &light);
+        for (t, px) in lit.data.chunks(3).enumerate() {
+            for (c, bc) in [0.5f32, 0.6, 0.7].into_iter().enumerate() {
+                let expected = display(0.5 * bc.powf(GAMMA)).0;
+                assert!((px[c] - expected).abs() < 1e-6, "pixel {t} {c}: {px:?}");
+            }
+        }
+    }
+
+    #[test]
     fn adjoint_matches_finite_differences() {
         let n = 6;
         let mut rng = Rng::new(9);
         let maps = random_maps(n, &mut rng);
         // Uneven channels put pixels both below and on the shoulder.
+        // An ambient term too, so that its gradients are checked.
         let light = ExemplarLight {
             intensity: [4000.0, 1500.0, 600.0],
+            ambient: 0.2,
             ..Default::default()
         };
         let w = Image {

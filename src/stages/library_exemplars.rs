@@ -24,7 +24,7 @@ use crate::material::graph::Maps;
 use crate::material::image::Image;
 use crate::material::library::Library;
 use crate::material::png::write_png8;
-use crate::render::exemplar::{ExemplarLight, SHOULDER_KNEE, render_exemplar};
+use crate::render::exemplar::{ExemplarLight, render_exemplar};
 use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKind, Wiring};
 
 /// Tiles across a default exemplar: a rectangle of a quarter, half or all of
@@ -33,10 +33,10 @@ use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKin
 /// (`uv_scale` in [1.5, 3] over parts of about half a UV unit to one and a half).
 pub const DEFAULT_TILES: u32 = 4;
 
-/// Radiance of the uniform environment added to the exemplar light (see
-/// [`add_ambient`]), relative to a white diffuse plane's: at 0.25 a white
-/// plane gets about a quarter as much from it as from the point light at the
-/// centre. Under the point light alone a metal is black but for the
+/// Radiance of the uniform environment added to the exemplar light
+/// ([`ExemplarLight::ambient`]), relative to a white diffuse plane's: at 0.25
+/// a white plane gets about a quarter as much from it as from the point light
+/// at the centre. Under the point light alone a metal is black but for the
 /// highlight in the middle, and a glossy dielectric a dark plane with a hot
 /// spot, while a room, or the references, show them in their own colour. On
 /// the synthetic Sweet Home 3D references (seeds 0-2, 87 parts) 0.15 to 0.35
@@ -64,7 +64,7 @@ impl StageKind for LibraryExemplars {
     type Params = LibraryExemplarsParams;
     const KIND: &'static str = "library.exemplars";
     const VERSION: u32 = 3;
-    const DOC: &'static str = "Renders every procedural material of the library (embedded, plus the workflow's material folders) as a flat DiffMat exemplar: camera and point light above a plane, GGX. Output `exemplars`: `<name>.png` per material and `index.json`.";
+    const DOC: &'static str = "Renders every procedural material of the library (embedded, plus the workflow's material folders) as a flat DiffMat exemplar: camera and point light above a plane, GGX, `tiles` repeats across, plus a uniform `ambient` environment. Output `exemplars`: `<name>.png` per material and `index.json`.";
     const SCOPE: Scope = Scope::Run;
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
@@ -108,7 +108,10 @@ impl StageKind for LibraryExemplars {
                 .map_err(|e| StageError::input(e.to_string()))?;
         }
         let out = ctx.output("exemplars")?;
-        let light = ExemplarLight::default();
+        let light = ExemplarLight {
+            ambient: params.ambient,
+            ..ExemplarLight::default()
+        };
         let mut index = Vec::new();
         for e in lib.materials() {
             let m = &e.graph.meta;
@@ -118,7 +121,7 @@ impl StageKind for LibraryExemplars {
             ctx.check_cancelled()?;
             let tile = e.graph.evaluate((params.size / params.tiles) as usize);
             let maps = repeat_maps(&tile, params.tiles as usize);
-            let img = add_ambient(&render_exemplar(&maps, &light), &maps, params.ambient);
+            let img = render_exemplar(&maps, &light);
             let file = format!("{}.png", m.name);
             write_png8(&img, &out.join(&file)).map_err(|e| StageError::io(e.to_string()))?;
             index.push(serde_json::json!({
@@ -137,55 +140,6 @@ impl StageKind for LibraryExemplars {
         ctx.notes.insert("materials".into(), index.len().into());
         Ok(())
     }
-}
-
-/// Display gamma of the exemplar renderer.
-const GAMMA: f32 = 2.2;
-
-/// The exemplar renderer's display curve (its shoulder above
-/// [`SHOULDER_KNEE`], then the gamma) and its inverse.
-fn display(x: f32) -> f32 {
-    let t = if x <= SHOULDER_KNEE {
-        x.max(0.0)
-    } else {
-        let s = (x - SHOULDER_KNEE) / (1.0 - SHOULDER_KNEE);
-        SHOULDER_KNEE + (1.0 - SHOULDER_KNEE) * s / (1.0 + s)
-    };
-    t.powf(1.0 / GAMMA)
-}
-
-fn radiance(y: f32) -> f32 {
-    let t = y.clamp(0.0, 1.0).powf(GAMMA);
-    if t <= SHOULDER_KNEE {
-        return t;
-    }
-    // Display values round to 8 bits, so the top of the shoulder stays finite.
-    let q = ((t - SHOULDER_KNEE) / (1.0 - SHOULDER_KNEE)).min(0.999);
-    SHOULDER_KNEE + (1.0 - SHOULDER_KNEE) * q / (1.0 - q)
-}
-
-/// `render` (display values of `maps` under the exemplar light) with a
-/// uniform environment of radiance `ambient` added in linear light. A uniform
-/// environment reflects about the diffuse albedo plus F0 whatever the
-/// normal and roughness, the same approximation the synthetic references use:
-/// the colour of metals and glossy materials shows, the relief stays the
-/// point light's.
-fn add_ambient(render: &Image, maps: &Maps, ambient: f32) -> Image {
-    if ambient <= 0.0 {
-        return render.clone();
-    }
-    let n = render.n;
-    Image::from_rows(n, 3, |j, row| {
-        for i in 0..n {
-            let t = j * n + i;
-            let m = maps.metallic.data[t].clamp(0.0, 1.0);
-            for c in 0..3 {
-                let a = maps.basecolor.data[3 * t + c].clamp(0.0, 1.0).powf(GAMMA);
-                let env = (1.0 - m) * (a + 0.04) + m * a;
-                row[3 * i + c] = display(radiance(render.data[3 * t + c]) + ambient * env);
-            }
-        }
-    })
 }
 
 /// `maps` repeated `tiles` x `tiles` times (the maps of a tileable material).
@@ -211,29 +165,6 @@ fn repeat_maps(maps: &Maps, tiles: usize) -> Maps {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_display_curve_inverts_and_ambient_adds_in_linear_light() {
-        for x in [0.0f32, 0.01, 0.3, 0.75, 0.9, 2.0] {
-            assert!((radiance(display(x)) - x).abs() < 1e-3 * (1.0 + x), "{x}");
-        }
-        // A black-and-white metal: grey albedo, metallic 1, lit only by the
-        // environment where the point light leaves it black.
-        let mut maps = Library::embedded().unwrap().materials()[0]
-            .graph
-            .evaluate(2);
-        maps.basecolor.data.fill(0.5);
-        maps.metallic.data.fill(1.0);
-        let black = Image::zeros(2, 3);
-        let lit = add_ambient(&black, &maps, 0.5);
-        let expected = display(0.5 * 0.5f32.powf(GAMMA));
-        assert!(
-            lit.data.iter().all(|v| (v - expected).abs() < 1e-5),
-            "{:?}",
-            lit.data
-        );
-        assert_eq!(add_ambient(&lit, &maps, 0.0).data, lit.data);
-    }
 
     #[test]
     fn repeated_maps_are_periodic_copies_of_the_tile() {
