@@ -73,6 +73,11 @@ pub struct KeyDescription {
     /// Service identity (protocol, models, request params; no secret).
     pub service: Option<serde_json::Value>,
     pub seed: u64,
+    /// Digest of the material library (embedded graphs and the workflow's
+    /// material folders), for stages that read it. Absent for the others,
+    /// whose keys are then what they were before the field existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub library: Option<BlobDigest>,
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
@@ -142,6 +147,7 @@ mod tests {
             files: BTreeMap::new(),
             service: None,
             seed: 0,
+            library: None,
         };
         let key = base.key();
         let mut changed = base.clone();
@@ -156,6 +162,14 @@ mod tests {
         let mut changed = base.clone();
         changed.version = 2;
         assert_ne!(changed.key(), key);
+        let mut changed = base.clone();
+        changed.library = Some(BlobDigest::of(b"a library"));
+        assert_ne!(changed.key(), key);
         assert_eq!(base.clone().key(), key);
+        // Without a library the field is left out, so keys of stages that do
+        // not read it are unchanged by its existence.
+        let text =
+            String::from_utf8(canonical_json(&serde_json::to_value(&base).unwrap())).unwrap();
+        assert!(!text.contains("library"), "{text}");
     }
 }

@@ -18,15 +18,15 @@ use std::collections::BTreeMap;
 use std::panic::AssertUnwindSafe;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Mutex, OnceLock};
 use std::time::Instant;
 
 use rayon::prelude::*;
 use serde::Serialize;
 
 use crate::cache::{
-    ActionKey, Artifact, Entry, Failure, InputKey, KeyDescription, Ledger, LedgerEvent, Store,
-    now_secs,
+    ActionKey, Artifact, BlobDigest, Entry, Failure, InputKey, KeyDescription, Ledger, LedgerEvent,
+    Store, now_secs,
 };
 use crate::dataset::{self, Item};
 use crate::stage::{ErrorClass, Scope, ServiceHandle, StageContext, StageError};
@@ -105,6 +105,9 @@ pub struct Session<'w> {
     pub services: BTreeMap<String, ServiceHandle>,
     /// Which stages are asked for (`--until`).
     pub active: Vec<bool>,
+    /// The material library's digest, read once, when a stage that reads
+    /// the library is first keyed (an error names the unreadable folder).
+    library: OnceLock<Result<BlobDigest, String>>,
 }
 
 impl<'w> Session<'w> {
@@ -168,6 +171,7 @@ impl<'w> Session<'w> {
             problems,
             services,
             active,
+            library: OnceLock::new(),
         })
     }
 
@@ -199,11 +203,28 @@ impl<'w> Session<'w> {
                 files.insert(shown, digest);
             }
         }
-        let service = stage
+        let service_spec = stage
             .service
             .as_ref()
-            .and_then(|name| self.workflow.services.get(name))
-            .map(|spec| spec.identity());
+            .and_then(|name| self.workflow.services.get(name));
+        let library = if stage
+            .kind
+            .reads_library(&*stage.params, service_spec.map(|spec| &spec.parsed))
+        {
+            let digest = self.library.get_or_init(|| {
+                crate::material::library::Library::digest(&self.workflow.material_dirs)
+                    .map_err(|err| err.to_string())
+            });
+            Some(digest.clone().map_err(|err| {
+                StageError::input(format!(
+                    "stage `{}`: the material library: {err}",
+                    stage.name
+                ))
+            })?)
+        } else {
+            None
+        };
+        let service = service_spec.map(|spec| spec.identity());
         Ok(KeyDescription {
             format: KeyDescription::FORMAT,
             kind: stage.kind.kind().to_string(),
@@ -225,6 +246,7 @@ impl<'w> Session<'w> {
             files,
             service,
             seed: self.workflow.seed,
+            library,
         })
     }
 

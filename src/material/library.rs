@@ -5,6 +5,7 @@
 //! `include_str!` per file); a test keeps it in step with the folder.
 
 use super::graph::{Graph, GraphError};
+use crate::cache::BlobDigest;
 use std::path::{Path, PathBuf};
 
 /// The material categories the agent may answer, as in the paper (section 3.3:
@@ -142,6 +143,41 @@ impl Library {
     /// Category names: the 19 built-in ones, then any that user materials add.
     pub fn categories(&self) -> &[String] {
         &self.categories
+    }
+
+    /// The digest of the library that [`Library::embedded`] and then
+    /// [`Library::with_user_dir_onto`] for each of `user_dirs` assemble: of
+    /// every graph file's name and text, embedded ones first, then each
+    /// folder's in order (later folders override earlier ones). Names inside
+    /// a folder are relative to it, so the digest does not depend on where
+    /// the folder lies.
+    pub fn digest(user_dirs: &[PathBuf]) -> Result<BlobDigest, LibraryError> {
+        // Every field is length-prefixed, so no two libraries serialise alike.
+        let mut bytes = Vec::new();
+        let mut field = |data: &[u8]| {
+            bytes.extend_from_slice(&(data.len() as u64).to_le_bytes());
+            bytes.extend_from_slice(data);
+        };
+        for (path, text) in super::embedded::FILES {
+            field(path.as_bytes());
+            field(text.as_bytes());
+        }
+        for dir in user_dirs {
+            field(b"user folder");
+            let mut files = Vec::new();
+            collect_toml(dir, 1, &mut files)?;
+            files.sort();
+            for file in files {
+                let text = std::fs::read(&file).map_err(|source| LibraryError::Dir {
+                    path: file.clone(),
+                    source,
+                })?;
+                let name = file.strip_prefix(dir).unwrap_or(&file);
+                field(name.to_string_lossy().replace('\\', "/").as_bytes());
+                field(&text);
+            }
+        }
+        Ok(BlobDigest::of(&bytes))
     }
 
     /// The material called `name`.

@@ -25,6 +25,8 @@ use std::path::PathBuf;
 
 use serde::Serialize;
 
+use crate::services::ServiceConfig;
+
 /// What an artefact is, so wiring errors are caught before anything runs.
 #[derive(
     Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, serde::Deserialize,
@@ -218,6 +220,13 @@ pub trait StageKind: Send + Sync + 'static {
         Vec::new()
     }
 
+    /// Whether the stage reads the material library (with the workflow's
+    /// material folders), given its service: then a digest of the library
+    /// goes into the key, so that editing a material reruns it.
+    fn reads_library(_params: &Self::Params, _service: Option<&ServiceConfig>) -> bool {
+        false
+    }
+
     /// Checks that go beyond the params' types (cross-field rules, wiring).
     fn validate(_params: &Self::Params, _wiring: &Wiring<'_>) -> Result<(), String> {
         Ok(())
@@ -269,6 +278,7 @@ pub trait ErasedStage: Send + Sync {
         item: &Item,
     ) -> Result<Vec<PathBuf>, StageError>;
     fn publish(&self, params: &dyn AnyParams) -> Vec<String>;
+    fn reads_library(&self, params: &dyn AnyParams, service: Option<&ServiceConfig>) -> bool;
     fn validate(&self, params: &dyn AnyParams, wiring: &Wiring<'_>) -> Result<(), String>;
     fn run(&self, params: &dyn AnyParams, ctx: &mut StageContext<'_>) -> Result<(), StageError>;
 }
@@ -350,6 +360,10 @@ impl<S: StageKind> ErasedStage for Kind<S> {
 
     fn publish(&self, params: &dyn AnyParams) -> Vec<String> {
         S::publish(Self::typed(params))
+    }
+
+    fn reads_library(&self, params: &dyn AnyParams, service: Option<&ServiceConfig>) -> bool {
+        S::reads_library(Self::typed(params), service)
     }
 
     fn validate(&self, params: &dyn AnyParams, wiring: &Wiring<'_>) -> Result<(), String> {

@@ -25,6 +25,7 @@ use crate::material::image::Image;
 use crate::material::library::Library;
 use crate::material::png::write_png8;
 use crate::render::exemplar::{ExemplarLight, render_exemplar};
+use crate::services::ServiceConfig;
 use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKind, Wiring};
 
 /// Tiles across a default exemplar: a rectangle of a quarter, half or all of
@@ -69,6 +70,10 @@ impl StageKind for LibraryExemplars {
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
         Some(Vec::new())
+    }
+
+    fn reads_library(_: &Self::Params, _: Option<&ServiceConfig>) -> bool {
+        true
     }
 
     fn outputs(_: &Self::Params) -> Vec<Port> {

@@ -76,6 +76,7 @@ use crate::render::prepare::RenderOptions;
 use crate::render::scene::{RoomOptions, Scene};
 use crate::render::scene_renderer::{DisplayImage, SceneRenderer};
 use crate::render::texture::Texture;
+use crate::services::ServiceConfig;
 use crate::stage::{ArtifactType, Port, StageContext, StageError, StageKind, Wiring};
 
 /// The `materials.optimize` stage kind.
@@ -281,6 +282,11 @@ impl StageKind for MaterialsOptimize {
                 "`materials.match`'s initial material and texture scale per part",
             ),
         ])
+    }
+
+    /// It starts each part from its matched library graph.
+    fn reads_library(_: &Self::Params, _: Option<&ServiceConfig>) -> bool {
+        true
     }
 
     fn outputs(_: &Self::Params) -> Vec<Port> {

@@ -77,6 +77,11 @@ impl StageKind for ReferencesGenerate {
         ])
     }
 
+    /// Only the `synthetic` backend renders library materials.
+    fn reads_library(_: &ReferencesParams, service: Option<&ServiceConfig>) -> bool {
+        service.is_some_and(|s| matches!(s.backend, BackendConfig::Synthetic(_)))
+    }
+
     fn outputs(_params: &ReferencesParams) -> Vec<Port> {
         vec![
             Port::new(

@@ -549,3 +549,85 @@ fn a_closed_stdout_ends_the_command_without_a_panic() {
         assert!(stderr.is_empty(), "{command:?}: {stderr}");
     }
 }
+
+/// A user material for [`editing_a_material_reruns_the_stages_that_read_the_library`].
+fn user_material(red: f32) -> String {
+    format!(
+        r#"[material]
+name = "user_red"
+category = "plastic"
+description = "a flat red plastic of the user's"
+
+[[node]]
+id = "red"
+op = "colour"
+params = {{ colour = [{red}, 0.05, 0.04] }}
+
+[output]
+basecolor = "red"
+normal = [0.5, 0.5, 1.0]
+roughness = 0.3
+metallic = 0.0
+"#
+    )
+}
+
+#[test]
+fn editing_a_material_reruns_the_stages_that_read_the_library() {
+    let project = Project::new();
+    project.manifest("items.jsonl", 2);
+    project.file("mats/user_red.toml", &user_material(0.7));
+    project.file(
+        "wf.toml",
+        &format!(
+            "{}{}",
+            HEADER.replace("out = \"out\"", "out = \"out\"\nmaterials = [\"mats\"]"),
+            r#"
+[stage.exemplars]
+kind = "library.exemplars"
+params = { size = 8, tiles = 1, categories = ["plastic"] }
+
+[stage.a]
+kind = "command"
+params = { argv = ["sh", "-c", "echo {item.id} > {output.r}"], outputs = ["r"] }
+"#
+        ),
+    );
+    let first = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(first.counts(), (3, 0, 0, 0));
+    let exemplar = || {
+        let shown = project
+            .run(&["show", "wf.toml", "--stage", "exemplars"])
+            .success()
+            .stdout();
+        let dir = shown
+            .lines()
+            .find_map(|l| l.strip_prefix("exemplars\t"))
+            .unwrap_or_else(|| panic!("`show` lists no exemplars:\n{shown}"))
+            .trim()
+            .to_string();
+        std::fs::read(std::path::Path::new(&dir).join("user_red.png")).unwrap()
+    };
+    let before = exemplar();
+
+    // The library is part of the exemplars' key, not of the command's.
+    project.file("mats/user_red.toml", &user_material(0.2));
+    let edited = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(edited.counts(), (1, 2, 0, 0));
+    assert_ne!(exemplar(), before, "the exemplar shows the edited colour");
+    let again = project.run(&["run", "wf.toml", "--json"]).success();
+    assert_eq!(again.counts(), (0, 3, 0, 0));
+
+    // An unreadable material folder fails the stage that reads it, by name,
+    // and not the others.
+    std::fs::remove_dir_all(project.path("mats")).unwrap();
+    let broken = project.run(&["run", "wf.toml", "--json"]);
+    assert_eq!(broken.counts(), (0, 2, 1, 0), "{}", broken.stderr());
+    assert!(
+        broken.stdout().contains("material library")
+            || broken.stderr().contains("material library"),
+        "{}\n{}",
+        broken.stdout(),
+        broken.stderr()
+    );
+}
