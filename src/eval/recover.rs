@@ -11,7 +11,7 @@
 //! then starts from the unperturbed library material (or from another
 //! material of the same category) and from the room's default lights, at the
 //! hidden UV scale (or one [`RecoverOptions::start_uv_factor`] off it), and
-//! runs its two stages.
+//! runs its stages (lights alone, materials, both; see [`fit`]).
 //!
 //! Two figures per part, both masked PSNR in display values:
 //! - `fit_psnr`: fitted vs reference render, in the part's own view, with the
@@ -836,6 +836,47 @@ mod tests {
         // Never a fitted view, never one twice.
         assert_eq!(pick_held_out(&pool, &fitted, 50, 5), vec![3, 0, 2]);
         assert!(pick_held_out(&pool, &fitted, 50, 0).contains(&3));
+    }
+
+    #[test]
+    fn stage_zero_explains_a_colour_cast_by_the_lights() {
+        // The hidden materials are the start's, so the start's error is the
+        // lights' alone; one fit iteration only measures the loss, so what
+        // the fit changed is stage 0's lights.
+        let mesh = three_part_cube();
+        let library = Library::embedded().unwrap();
+        let options = |warmup| RecoverOptions {
+            assignments: vec![
+                ("a".into(), "painted_wood".into()),
+                ("b".into(), "white_abs".into()),
+                ("c".into(), "walnut".into()),
+            ],
+            perturb: 0.0,
+            resolution: 64,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 32,
+                material_iters: 1,
+                joint_iters: 0,
+                uv_scale_factors: Vec::new(),
+                light_warmup_iters: warmup,
+                ..FitOptions::default()
+            },
+            ..RecoverOptions::default()
+        };
+        let held = recover(&mesh, &library, &Builtin::new(), &options(0), |_, _| {}).unwrap();
+        let warmed = recover(&mesh, &library, &Builtin::new(), &options(30), |_, _| {}).unwrap();
+        let fitted: Vec<_> = warmed.parts.iter().filter(|p| p.view.is_some()).collect();
+        assert!(!fitted.is_empty());
+        for (h, w) in held
+            .parts
+            .iter()
+            .zip(&warmed.parts)
+            .filter(|(h, _)| h.view.is_some())
+        {
+            assert!((h.fit_psnr - h.start_psnr).abs() < 1e-3, "{h:?}");
+            assert!(w.fit_psnr > w.start_psnr + 6.0, "{w:?}");
+        }
     }
 
     #[test]

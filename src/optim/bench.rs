@@ -100,6 +100,8 @@ pub fn bench_optimize(
             material_iters: half,
             joint_iters: options.iterations - half,
             uv_scale_factors: Vec::new(),
+            // Only the Adam iterations are timed.
+            light_warmup_iters: 0,
             ..FitOptions::default()
         },
         ..RecoverOptions::default()
@@ -159,9 +161,10 @@ pub fn bench_optimize(
         let full = recover(mesh, library, extractor, &defaults, |_, _| {})?;
         let _ = writeln!(
             out,
-            "default fit: {} views at {}^2, {} + {} iterations, {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations): fit {:.1} s ({:.1} s with references and relighting)",
+            "default fit: {} views at {}^2, {} + {} + {} iterations (lights, materials, both), {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations): fit {:.1} s ({:.1} s with references and relighting)",
             full.views.len(),
             defaults.resolution,
+            defaults.fit.light_warmup_iters,
             defaults.fit.material_iters,
             defaults.fit.joint_iters,
             defaults.fit.map_size,

@@ -21,7 +21,9 @@ use std::time::{Duration, Instant};
 use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamConfig};
-use super::loss::{LossTerms, LossWeights, ViewTarget, combine, part_scores, view_loss};
+use super::loss::{
+    LossTerms, LossWeights, ViewTarget, coarse_pixel_l1, combine, part_scores, view_loss,
+};
 use super::schedule::Schedule;
 use crate::features::{FeatureError, FeatureExtractor};
 use crate::material::graph::{Graph, MapGrads};
@@ -64,13 +66,24 @@ pub struct FitOptions {
     /// A scale replaces the initial one only when its score is lower by at
     /// least this fraction.
     pub uv_scale_margin: f32,
+    /// Stage 0: iterations over the lights alone, with the initial
+    /// materials, before the UV-scale search and stage 1 (0: none).
+    pub light_warmup_iters: usize,
+    /// Blur of the coarse pixel term ([`coarse_pixel_l1`]) at the start of
+    /// stage 1, as a Gaussian's standard deviation in units of the view's
+    /// longer side; it shrinks linearly to nothing by the end of stage 1
+    /// (0: no coarse term).
+    pub coarse_sigma: f32,
 }
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
 /// working resolution fits in well under a minute on two cores, and the loss
 /// has flattened by then. Ten-iteration trial fits of the initial scale and
 /// of two others add a quarter to that; a 5% margin keeps the matched
-/// scale against candidates that only tie it. A step of 0.01 in normalised units is a percent of
+/// scale against candidates that only tie it. Twenty light-only iterations
+/// first (see [`fit`]) move the lights by up to about their jitter in the
+/// recovery check. The coarse term starts at a blur of 1/32 of the view (8
+/// pixels at 256^2), wider than a board joint is thin. A step of 0.01 in normalised units is a percent of
 /// each parameter's range; lights move ten times faster in log units (a step
 /// is 10% of intensity), since they start far from any reference's exposure.
 impl Default for FitOptions {
@@ -89,6 +102,8 @@ impl Default for FitOptions {
             uv_scale_trials: 2,
             uv_scale_trial_iters: 10,
             uv_scale_margin: 0.05,
+            light_warmup_iters: 20,
+            coarse_sigma: 1.0 / 32.0,
         }
     }
 }
@@ -299,6 +314,7 @@ pub fn search_uv_scales(
         material_iters: options.uv_scale_trial_iters,
         joint_iters: 0,
         uv_scale_factors: Vec::new(),
+        light_warmup_iters: 0,
         ..options.clone()
     };
     let trials_on = options.uv_scale_trials > 0 && options.uv_scale_trial_iters > 0;
@@ -388,6 +404,24 @@ pub fn search_uv_scales(
 
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and
 /// stops the fit early (keeping the best iterate so far) by returning `false`.
+///
+/// Before the paper's two stages, [`FitOptions::light_warmup_iters`] fit the
+/// lights alone to the references with the initial materials (stage 0).
+/// A per-channel scale of every light and its inverse on every albedo render
+/// alike (up to the weak white specular of dielectrics), so the images
+/// cannot say how a colour cast splits between lights and materials; if the
+/// materials go first (stage 1 holds the lights), each part's albedo takes
+/// the whole cast, and a near-white part then shows it under any other
+/// light. The initial materials are the better-known half of that split
+/// (the matched library materials, or in the recovery check a tenth of a
+/// range from the hidden ones), while the room's lights are a guess; so the
+/// lights take what the initial materials cannot explain, the UV-scale
+/// search and stage 1 start from them, and stage 2 refines both.
+///
+/// In stage 1 the pixel term's gradient also gets a coarse copy of it
+/// ([`coarse_pixel_l1`], its blur fading out over the stage), so that thin
+/// features have a basin to find their places in; the recorded loss (and so
+/// the choice of the best iterate) is always eq. 2's.
 pub fn fit(
     views: &[FitView],
     parts: &[FitPart],
@@ -395,6 +429,25 @@ pub fn fit(
     extractor: &dyn FeatureExtractor,
     options: &FitOptions,
     mut progress: impl FnMut(usize, &LossTerms) -> bool,
+) -> Result<FitResult, FitError> {
+    fit_dyn(
+        views,
+        parts,
+        initial_radiance,
+        extractor,
+        options,
+        &mut progress,
+    )
+}
+
+/// [`fit`], not generic (it calls itself for stage 0).
+fn fit_dyn(
+    views: &[FitView],
+    parts: &[FitPart],
+    initial_radiance: &[[f32; 3]],
+    extractor: &dyn FeatureExtractor,
+    options: &FitOptions,
+    progress: &mut dyn FnMut(usize, &LossTerms) -> bool,
 ) -> Result<FitResult, FitError> {
     for (p, part) in parts.iter().enumerate() {
         if let Some(v) = part.view.filter(|&v| v >= views.len()) {
@@ -414,6 +467,31 @@ pub fn fit(
             expected: v.view.lights,
         });
     }
+    let warmed;
+    let initial_radiance =
+        if options.light_warmup_iters > 0 && options.material_iters + options.joint_iters > 0 {
+            let warmup = FitOptions {
+                material_iters: 0,
+                joint_iters: options.light_warmup_iters,
+                material_lr: 0.0,
+                uv_scale_factors: Vec::new(),
+                light_warmup_iters: 0,
+                coarse_sigma: 0.0,
+                ..options.clone()
+            };
+            warmed = fit_dyn(
+                views,
+                parts,
+                initial_radiance,
+                extractor,
+                &warmup,
+                &mut |_, _| true,
+            )?
+            .radiance;
+            &warmed[..]
+        } else {
+            initial_radiance
+        };
     let uv_scales = search_uv_scales(views, parts, initial_radiance, extractor, options)?;
     let fitted: Vec<usize> = (0..parts.len())
         .filter(|&p| parts[p].view.is_some())
@@ -492,11 +570,27 @@ pub fn fit(
             .collect();
         let t2 = Instant::now();
         let with_gram = options.weights.gram != 0.0;
-        let losses = views
+        let mut losses = views
             .iter()
             .zip(&renders)
             .map(|(v, r)| view_loss(r, &v.target, extractor, with_gram))
             .collect::<Result<Vec<_>, _>>()?;
+        if it < options.material_iters && options.coarse_sigma > 0.0 {
+            let fade = 1.0 - it as f32 / options.material_iters as f32;
+            for ((v, r), l) in views.iter().zip(&renders).zip(&mut losses) {
+                let sigma = options.coarse_sigma * fade * r.width.max(r.height) as f32;
+                // Below half a pixel the blur is the plain term again.
+                if sigma >= 0.5 {
+                    coarse_pixel_l1(
+                        r,
+                        &v.target.reference,
+                        &v.target.masks,
+                        sigma,
+                        &mut l.d_pixel,
+                    );
+                }
+            }
+        }
         let (terms, d_images) = combine(&losses, pairs, &options.weights);
         let t3 = Instant::now();
         timings.materials += t1 - t0;
@@ -522,7 +616,13 @@ pub fn fit(
             grads.add(s.backward(&v.view, &materials, d));
         }
         let mut g_flat = vec![0.0f32; total_params];
-        for (k, &p) in fitted.iter().enumerate() {
+        // With the materials held (stage 0), their adjoints are not needed.
+        let fitted_materials = if options.material_lr != 0.0 {
+            &fitted[..]
+        } else {
+            &[]
+        };
+        for (k, &p) in fitted_materials.iter().enumerate() {
             let (texture, tape) = evaluated[p].as_ref().expect("fitted parts are evaluated");
             let buf = std::mem::take(&mut grads.textures[p]);
             let map_grads = if buf.is_empty() {

@@ -273,6 +273,94 @@ pub fn masked_l1(
     loss
 }
 
+/// A normalised Gaussian of standard deviation `sigma` pixels, cut at three
+/// of them.
+fn gaussian_kernel(sigma: f32) -> Vec<f32> {
+    let r = (3.0 * sigma).ceil().max(1.0) as i64;
+    let k: Vec<f32> = (-r..=r)
+        .map(|i| (-0.5 * (i as f32 / sigma).powi(2)).exp())
+        .collect();
+    let sum: f32 = k.iter().sum();
+    k.into_iter().map(|v| v / sum).collect()
+}
+
+/// `data` (interleaved RGB, `width` columns) convolved with `kernel` along
+/// rows and then columns, zero outside the image. With a symmetric kernel
+/// and zero padding the operator is symmetric, so it is its own adjoint.
+fn blur_rgb(data: &[f32], width: usize, kernel: &[f32]) -> Vec<f32> {
+    let height = data.len() / (3 * width).max(1);
+    let r = (kernel.len() / 2) as i64;
+    let pass = |src: &[f32], along_x: bool| {
+        let mut out = vec![0.0f32; src.len()];
+        for y in 0..height as i64 {
+            for x in 0..width as i64 {
+                let mut acc = [0.0f32; 3];
+                for (k, &w) in kernel.iter().enumerate() {
+                    let d = k as i64 - r;
+                    let (sx, sy) = if along_x { (x + d, y) } else { (x, y + d) };
+                    if sx < 0 || sy < 0 || sx >= width as i64 || sy >= height as i64 {
+                        continue;
+                    }
+                    let j = 3 * (sy as usize * width + sx as usize);
+                    for c in 0..3 {
+                        acc[c] += w * src[j + c];
+                    }
+                }
+                let i = 3 * (y as usize * width + x as usize);
+                out[i..i + 3].copy_from_slice(&acc);
+            }
+        }
+        out
+    };
+    pass(&pass(data, true), false)
+}
+
+/// A coarse copy of L_pixel (eq. 4) for one view: over every mask, the mean
+/// absolute value of the render's difference from the reference blurred by
+/// a Gaussian of `sigma` pixels, summed over masks; its gradient w.r.t. the
+/// render is added into `grad`.
+///
+/// A thin feature (a board joint, a mortar line) moved by more than its
+/// width from where the reference has it gets no gradient from the plain
+/// L1: the loss is flat until the two overlap. Blurred, both become wide
+/// bumps that overlap, so the descent can slide the feature into place.
+pub fn coarse_pixel_l1(
+    render: &DisplayImage,
+    reference: &DisplayImage,
+    masks: &[PartMask],
+    sigma: f32,
+    grad: &mut [f32],
+) -> f64 {
+    if masks.is_empty() || !(sigma > 0.0) {
+        return 0.0;
+    }
+    let kernel = gaussian_kernel(sigma);
+    let diff: Vec<f32> = render
+        .data
+        .iter()
+        .zip(&reference.data)
+        .map(|(a, b)| a - b)
+        .collect();
+    let blurred = blur_rgb(&diff, render.width, &kernel);
+    let mut sign = vec![0.0f32; diff.len()];
+    let mut loss = 0.0;
+    for mask in masks {
+        let n = (mask.count * 3) as f64;
+        for (i, _) in mask.inside.iter().enumerate().filter(|(_, v)| **v) {
+            for c in 0..3 {
+                let d = blurred[3 * i + c];
+                loss += f64::from(d.abs()) / n;
+                sign[3 * i + c] +=
+                    (f64::from(d.signum() * f32::from(u8::from(d != 0.0))) / n) as f32;
+            }
+        }
+    }
+    for (g, s) in grad.iter_mut().zip(blur_rgb(&sign, render.width, &kernel)) {
+        *g += s;
+    }
+    loss
+}
+
 /// Per-channel mean and variance over the mask's pixels.
 fn moments(img: &DisplayImage, mask: &PartMask) -> ([f64; 3], [f64; 3]) {
     let n = mask.count as f64;
@@ -544,6 +632,64 @@ mod tests {
             );
             assert!(an.abs() > 1e-5, "{name} has no gradient");
         }
+    }
+
+    #[test]
+    fn coarse_pixel_gradient_matches_finite_differences_and_sees_a_moved_line() {
+        let (w, h) = (40, 30);
+        let reference = random_image(w, h, 4, 0.0, 0.4);
+        let render = random_image(w, h, 5, 0.3, 0.9);
+        let masks = vec![
+            blob(w, h, 0, 12.0, 14.0, 10.0),
+            blob(w, h, 1, 30.0, 15.0, 7.0),
+        ];
+        let mut grad = vec![0.0f32; w * h * 3];
+        coarse_pixel_l1(&render, &reference, &masks, 2.0, &mut grad);
+        let mut rng = Rng::new(6);
+        let dir: Vec<f32> = (0..w * h * 3).map(|_| rng.range_f32(-1.0, 1.0)).collect();
+        let at = |s: f32| {
+            let img = DisplayImage {
+                data: render
+                    .data
+                    .iter()
+                    .zip(&dir)
+                    .map(|(a, d)| a + s * d)
+                    .collect(),
+                ..render.clone()
+            };
+            coarse_pixel_l1(&img, &reference, &masks, 2.0, &mut vec![0.0; w * h * 3])
+        };
+        let eps = 1e-3f32;
+        let fd = (at(eps) - at(-eps)) / (2.0 * f64::from(eps));
+        let an: f64 = grad.iter().zip(&dir).map(|(a, b)| f64::from(a * b)).sum();
+        assert!(
+            (fd - an).abs() <= 0.02 * fd.abs().max(an.abs()),
+            "fd {fd} vs {an}"
+        );
+        // A one-pixel dark line a few pixels right of the reference's: the
+        // plain L1 is the same at every such distance, the coarse one falls as
+        // the line comes closer.
+        let line = |x0: usize| {
+            let mut img = DisplayImage::filled(w, h, [0.8; 3]);
+            for y in 0..h {
+                img.data[3 * (y * w + x0)..3 * (y * w + x0) + 3].fill(0.1);
+            }
+            img
+        };
+        let all = PartMask::new(0, vec![true; w * h], w).unwrap();
+        let reference = line(20);
+        let coarse = |x0: usize| {
+            coarse_pixel_l1(
+                &line(x0),
+                &reference,
+                std::slice::from_ref(&all),
+                3.0,
+                &mut vec![0.0; w * h * 3],
+            )
+        };
+        let plain = |x0: usize| masked_l1(&line(x0), &reference, &all, &mut vec![0.0; w * h * 3]);
+        assert!((plain(24) - plain(22)).abs() < 1e-9);
+        assert!(coarse(22) < coarse(23) && coarse(23) < coarse(24));
     }
 
     #[test]

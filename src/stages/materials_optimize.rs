@@ -88,6 +88,8 @@ crate::stage_params! {
         pub resolution: u32 = 256,
         /// Side of the material maps evaluated every iteration.
         pub map_size: usize = FitOptions::default().map_size,
+        /// Stage 0 iterations before the paper's two: lights only, with the matched materials.
+        pub light_warmup_iters: usize = FitOptions::default().light_warmup_iters,
         /// Stage 1 iterations: materials only, lights fixed (section 3.5).
         pub material_iters: usize = FitOptions::default().material_iters,
         /// Stage 2 iterations: materials and light intensities jointly (section 3.5).
@@ -102,6 +104,8 @@ crate::stage_params! {
         pub adam: AdamConfig = AdamConfig::default(),
         /// lambda_1..4 of eq. 2: `{resized, pixel, stat, gram}` (the paper gives no values).
         pub weights: LossWeights = LossWeights::default(),
+        /// Blur of stage 1's coarse pixel term at its start, in view sides (fades to 0 over stage 1; 0: off).
+        pub coarse_sigma: f32 = FitOptions::default().coarse_sigma,
         /// Longer side of the masked crops whose CNN features L_gram compares.
         pub gram_size: usize = DEFAULT_GRAM_SIZE,
         /// Feature extractor of L_gram: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}`.
@@ -141,6 +145,8 @@ impl MaterialsOptimizeParams {
             uv_scale_trials: self.uv_scale_trials,
             uv_scale_trial_iters: self.uv_scale_trial_iters,
             uv_scale_margin: self.uv_scale_margin,
+            light_warmup_iters: self.light_warmup_iters,
+            coarse_sigma: self.coarse_sigma,
         }
     }
 }
@@ -254,7 +260,7 @@ impl StageKind for MaterialsOptimize {
     type Params = MaterialsOptimizeParams;
 
     const KIND: &'static str = "materials.optimize";
-    const VERSION: u32 = 2;
+    const VERSION: u32 = 3;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); Adam, stage 1 materials only, stage 2 materials and lights; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
