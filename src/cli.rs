@@ -275,6 +275,12 @@ pub enum EvalCommand {
         /// Start the fit at the hidden UV scale times this (checks the UV-scale search).
         #[arg(long, default_value_t = 1.0)]
         start_uv_factor: f32,
+        /// Light-only iterations before the fit's two stages (stage 0).
+        #[arg(long, default_value_t = crate::optim::fit::FitOptions::default().light_warmup_iters)]
+        light_warmup_iters: usize,
+        /// Blur of stage 1's coarse pixel term at its start, in view sides (0: off).
+        #[arg(long, default_value_t = crate::optim::fit::FitOptions::default().coarse_sigma)]
+        coarse_sigma: f32,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -1121,6 +1127,8 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             start_from_other,
             light_jitter,
             start_uv_factor,
+            light_warmup_iters,
+            coarse_sigma,
             seed,
         } => {
             let library = match library(dirs) {
@@ -1144,6 +1152,11 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
                     light_jitter,
                     start_uv_factor,
                     seed,
+                    fit: crate::optim::fit::FitOptions {
+                        light_warmup_iters,
+                        coarse_sigma,
+                        ..Default::default()
+                    },
                     ..Default::default()
                 },
                 csv,

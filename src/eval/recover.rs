@@ -11,7 +11,7 @@
 //! then starts from the unperturbed library material (or from another
 //! material of the same category) and from the room's default lights, at the
 //! hidden UV scale (or one [`RecoverOptions::start_uv_factor`] off it), and
-//! runs its stages (lights alone, materials, both; see [`fit`]).
+//! runs its stages (see [`fit`]).
 //!
 //! Two figures per part, both masked PSNR in display values:
 //! - `fit_psnr`: fitted vs reference render, in the part's own view, with the

@@ -80,10 +80,10 @@ pub struct FitOptions {
 /// working resolution fits in well under a minute on two cores, and the loss
 /// has flattened by then. Ten-iteration trial fits of the initial scale and
 /// of two others add a quarter to that; a 5% margin keeps the matched
-/// scale against candidates that only tie it. Twenty light-only iterations
-/// first (see [`fit`]) move the lights by up to about their jitter in the
-/// recovery check. The coarse term starts at a blur of 1/32 of the view (8
-/// pixels at 256^2), wider than a board joint is thin. A step of 0.01 in normalised units is a percent of
+/// scale against candidates that only tie it. Stage 0 and the coarse term
+/// are off (see [`fit`] for what they trade; 20 iterations and a blur of
+/// 1/32 of the view, 8 pixels at 256^2, are the settings measured). A step
+/// of 0.01 in normalised units is a percent of
 /// each parameter's range; lights move ten times faster in log units (a step
 /// is 10% of intensity), since they start far from any reference's exposure.
 impl Default for FitOptions {
@@ -102,8 +102,8 @@ impl Default for FitOptions {
             uv_scale_trials: 2,
             uv_scale_trial_iters: 10,
             uv_scale_margin: 0.05,
-            light_warmup_iters: 20,
-            coarse_sigma: 1.0 / 32.0,
+            light_warmup_iters: 0,
+            coarse_sigma: 0.0,
         }
     }
 }
@@ -405,8 +405,10 @@ pub fn search_uv_scales(
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and
 /// stops the fit early (keeping the best iterate so far) by returning `false`.
 ///
-/// Before the paper's two stages, [`FitOptions::light_warmup_iters`] fit the
-/// lights alone to the references with the initial materials (stage 0).
+/// Two aids, both off by default (see the branch report on
+/// `eval recover`): before the paper's two stages,
+/// [`FitOptions::light_warmup_iters`] fit the lights alone to the references
+/// with the initial materials (stage 0).
 /// A per-channel scale of every light and its inverse on every albedo render
 /// alike (up to the weak white specular of dielectrics), so the images
 /// cannot say how a colour cast splits between lights and materials; if the
@@ -416,7 +418,10 @@ pub fn search_uv_scales(
 /// (the matched library materials, or in the recovery check a tenth of a
 /// range from the hidden ones), while the room's lights are a guess; so the
 /// lights take what the initial materials cannot explain, the UV-scale
-/// search and stage 1 start from them, and stage 2 refines both.
+/// search and stage 1 start from them, and stage 2 refines both. When the
+/// initial material is a wrong one (another of its category), stage 0 turns
+/// the difference into wrong lights instead, which every other part then
+/// sees: that is why it is not on by default.
 ///
 /// In stage 1 the pixel term's gradient also gets a coarse copy of it
 /// ([`coarse_pixel_l1`], its blur fading out over the stage), so that thin

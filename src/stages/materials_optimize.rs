@@ -260,7 +260,7 @@ impl StageKind for MaterialsOptimize {
     type Params = MaterialsOptimizeParams;
 
     const KIND: &'static str = "materials.optimize";
-    const VERSION: u32 = 3;
+    const VERSION: u32 = 2;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); Adam, stage 1 materials only, stage 2 materials and lights; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {

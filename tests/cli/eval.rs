@@ -26,7 +26,6 @@ fn demo_args(project: &Project) -> Vec<String> {
         "stage.optimize.params.map_size=32".into(),
         "stage.optimize.params.material_iters=6".into(),
         "stage.optimize.params.joint_iters=4".into(),
-        "stage.optimize.params.light_warmup_iters=2".into(),
         "stage.optimize.params.uv_scale_factors=[0.5, 1.0, 2.0]".into(),
     ] {
         args.push("--set".into());

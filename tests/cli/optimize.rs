@@ -9,14 +9,13 @@ use crate::support::Project;
 
 /// Settings that keep every stage small: one item, low resolutions, a few
 /// iterations on small maps, one sample per pixel in the previews.
-const REDUCED: [&str; 13] = [
+const REDUCED: [&str; 12] = [
     "stage.views.params.resolution=128",
     "stage.exemplars.params.size=64",
     "stage.optimize.params.resolution=64",
     "stage.optimize.params.map_size=32",
     "stage.optimize.params.material_iters=6",
     "stage.optimize.params.joint_iters=4",
-    "stage.optimize.params.light_warmup_iters=2",
     "stage.optimize.params.uv_scale_factors=[0.5, 1.0, 2.0]",
     "stage.optimize.params.uv_scale_trial_iters=2",
     "stage.export.params.size=32",
