@@ -331,7 +331,7 @@ pub fn coarse_pixel_l1(
     sigma: f32,
     grad: &mut [f32],
 ) -> f64 {
-    if masks.is_empty() || !(sigma > 0.0) {
+    if masks.is_empty() || sigma.is_nan() || sigma <= 0.0 {
         return 0.0;
     }
     let kernel = gaussian_kernel(sigma);
