@@ -405,8 +405,7 @@ pub fn search_uv_scales(
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and
 /// stops the fit early (keeping the best iterate so far) by returning `false`.
 ///
-/// Two aids, both off by default (see the branch report on
-/// `eval recover`): before the paper's two stages,
+/// Two aids, both off by default: before the paper's two stages,
 /// [`FitOptions::light_warmup_iters`] fit the lights alone to the references
 /// with the initial materials (stage 0).
 /// A per-channel scale of every light and its inverse on every albedo render
@@ -423,10 +422,12 @@ pub fn search_uv_scales(
 /// the difference into wrong lights instead, which every other part then
 /// sees: that is why it is not on by default.
 ///
-/// In stage 1 the pixel term's gradient also gets a coarse copy of it
-/// ([`coarse_pixel_l1`], its blur fading out over the stage), so that thin
-/// features have a basin to find their places in; the recorded loss (and so
-/// the choice of the best iterate) is always eq. 2's.
+/// With [`FitOptions::coarse_sigma`], stage 1's pixel-term gradient also
+/// gets a coarse copy of it ([`coarse_pixel_l1`], its blur fading out over
+/// the stage), so that thin features have a basin to find their places in;
+/// the recorded loss (and so the choice of the best iterate) is always eq.
+/// 2's. On the recovery check it placed painted boards' joints in some runs
+/// and not in others of nearly the same settings, so it is not on either.
 pub fn fit(
     views: &[FitView],
     parts: &[FitPart],
