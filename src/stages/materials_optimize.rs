@@ -89,6 +89,8 @@ crate::stage_params! {
         pub resolution: u32 = 256,
         /// Side of the material maps evaluated every iteration.
         pub map_size: usize = FitOptions::default().map_size,
+        /// Stage 0 iterations before the paper's two: lights only, with the matched materials.
+        pub light_warmup_iters: usize = FitOptions::default().light_warmup_iters,
         /// Stage 1 iterations: materials only, lights fixed (section 3.5).
         pub material_iters: usize = FitOptions::default().material_iters,
         /// Stage 2 iterations: materials and light intensities jointly (section 3.5).
@@ -103,6 +105,8 @@ crate::stage_params! {
         pub adam: AdamConfig = AdamConfig::default(),
         /// lambda_1..4 of eq. 2: `{resized, pixel, stat, gram}` (the paper gives no values).
         pub weights: LossWeights = LossWeights::default(),
+        /// Blur of stage 1's coarse pixel term at its start, in view sides (fades to 0 over stage 1; 0: off).
+        pub coarse_sigma: f32 = FitOptions::default().coarse_sigma,
         /// Longer side of the masked crops whose CNN features L_gram compares.
         pub gram_size: usize = DEFAULT_GRAM_SIZE,
         /// Feature extractor of L_gram: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}`.
@@ -142,6 +146,8 @@ impl MaterialsOptimizeParams {
             uv_scale_trials: self.uv_scale_trials,
             uv_scale_trial_iters: self.uv_scale_trial_iters,
             uv_scale_margin: self.uv_scale_margin,
+            light_warmup_iters: self.light_warmup_iters,
+            coarse_sigma: self.coarse_sigma,
         }
     }
 }
