@@ -38,6 +38,7 @@
 //! strongly the filters respond, i.e. contrast); on synthetic references of
 //! the Sweet Home 3D models the two differ by a few parts in a hundred.
 
+use super::net::normalised_blur;
 use super::{FeatureError, FeatureExtractor};
 use crate::imaging::{Mask, Planar, Rect, bounding_box};
 use crate::render::exemplar::ExemplarLight;
@@ -461,7 +462,7 @@ fn part_features(
             let m = mask
                 .resize(f.width, f.height)
                 .map_err(|_| MatchError::EmptyMask)?;
-            Ok(window_mean(&f, &m, params.feature_window))
+            Ok(normalised_blur(&f, &m, params.feature_window))
         })
         .collect()
 }
@@ -475,56 +476,7 @@ const COLOUR_RADIUS: usize = 8;
 /// each pixel: what a texture looks like from a step back, its colour and
 /// brightness without its detail.
 fn local_colour(image: &Planar, mask: &Planar) -> Planar {
-    window_mean(image, mask, COLOUR_RADIUS)
-}
-
-/// Each channel of `image` averaged, weighted by `mask` (of the same size),
-/// over the `(2 radius + 1)^2` window around each pixel (clipped at the
-/// edges); 0 where the window holds no weight. Box sums are separable, so
-/// running sums make it linear in the pixels whatever the radius.
-fn window_mean(image: &Planar, mask: &Planar, radius: usize) -> Planar {
-    let (w, h) = (image.width, image.height);
-    let n = w * h;
-    // Sums over [i - r, i + r] of a line of `len` values `at(i)`, clipped.
-    let box_line = |len: usize, at: &dyn Fn(usize) -> f64, out: &mut dyn FnMut(usize, f64)| {
-        let mut prefix = Vec::with_capacity(len + 1);
-        prefix.push(0.0f64);
-        for i in 0..len {
-            prefix.push(prefix[i] + at(i));
-        }
-        for i in 0..len {
-            let (lo, hi) = (i.saturating_sub(radius), (i + radius + 1).min(len));
-            out(i, prefix[hi] - prefix[lo]);
-        }
-    };
-    let box2d = |values: &[f64]| {
-        let mut rows = vec![0.0f64; n];
-        for y in 0..h {
-            box_line(w, &|x| values[y * w + x], &mut |x, v| rows[y * w + x] = v);
-        }
-        let mut out = vec![0.0f64; n];
-        for x in 0..w {
-            box_line(h, &|y| rows[y * w + x], &mut |y, v| out[y * w + x] = v);
-        }
-        out
-    };
-    let weights: Vec<f64> = mask.data[..n].iter().map(|&m| f64::from(m)).collect();
-    let weight = box2d(&weights);
-    let mut out = Planar::zeros(image.channels, w, h);
-    for c in 0..image.channels {
-        let plane = &image.data[c * n..(c + 1) * n];
-        let weighted: Vec<f64> = plane
-            .iter()
-            .zip(&weights)
-            .map(|(&v, &m)| f64::from(v) * m)
-            .collect();
-        for (i, sum) in box2d(&weighted).into_iter().enumerate() {
-            if weight[i] > 1e-9 {
-                out.data[c * n + i] = (sum / weight[i]) as f32;
-            }
-        }
-    }
-    out
+    normalised_blur(image, mask, COLOUR_RADIUS)
 }
 
 /// sRGB-ish `[0, 1]` to linear light.
@@ -1115,7 +1067,7 @@ mod tests {
         });
         let mask = Planar::from_fn(1, 13, 9, |_, x, y| ((x * 7 + y * 3) % 4) as f32 / 3.0);
         let r = 3usize;
-        let fast = window_mean(&image, &mask, r);
+        let fast = normalised_blur(&image, &mask, r);
         for (c, x, y) in [(0usize, 0usize, 0usize), (1, 6, 4), (0, 12, 8), (1, 2, 7)] {
             let (mut sum, mut weight) = (0.0f64, 0.0f64);
             for yy in y.saturating_sub(r)..=(y + r).min(8) {

@@ -231,8 +231,9 @@ fn forward_op(op: &Op, x: &Planar) -> Planar {
 }
 
 /// `blur(x * m) / blur(m)` per channel, with `m` a one-channel weight map the
-/// size of `x`; zero where the window holds no weight.
-fn normalised_blur(x: &Planar, m: &Planar, r: usize) -> Planar {
+/// size of `x`: the `m`-weighted mean over the `(2r + 1)^2` window around
+/// each pixel, clipped at the edges; zero where the window holds no weight.
+pub(crate) fn normalised_blur(x: &Planar, m: &Planar, r: usize) -> Planar {
     let n = x.width * x.height;
     let weight = box_blur(m, r);
     let mut weighted = x.clone();

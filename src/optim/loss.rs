@@ -563,6 +563,19 @@ mod tests {
     use crate::features::Builtin;
     use crate::util::Rng;
 
+    /// `render + s dir`: a step along a direction, for finite differences.
+    fn nudged(render: &DisplayImage, dir: &[f32], s: f32) -> DisplayImage {
+        DisplayImage {
+            data: render
+                .data
+                .iter()
+                .zip(dir)
+                .map(|(a, d)| a + s * d)
+                .collect(),
+            ..render.clone()
+        }
+    }
+
     fn random_image(w: usize, h: usize, seed: u64, lo: f32, hi: f32) -> DisplayImage {
         let mut rng = Rng::new(seed);
         DisplayImage {
@@ -598,18 +611,7 @@ mod tests {
         let v = view_loss(&render, &target, &extractor, true).unwrap();
         let mut rng = Rng::new(3);
         let dir: Vec<f32> = (0..w * h * 3).map(|_| rng.range_f32(-1.0, 1.0)).collect();
-        let at = |s: f32| {
-            let img = DisplayImage {
-                data: render
-                    .data
-                    .iter()
-                    .zip(&dir)
-                    .map(|(a, d)| a + s * d)
-                    .collect(),
-                ..render.clone()
-            };
-            view_loss(&img, &target, &extractor, true).unwrap()
-        };
+        let at = |s: f32| view_loss(&nudged(&render, &dir, s), &target, &extractor, true).unwrap();
         let eps = 1e-3f32;
         let (p, m) = (at(eps), at(-eps));
         let dot = |g: &[f32]| {
@@ -648,16 +650,13 @@ mod tests {
         let mut rng = Rng::new(6);
         let dir: Vec<f32> = (0..w * h * 3).map(|_| rng.range_f32(-1.0, 1.0)).collect();
         let at = |s: f32| {
-            let img = DisplayImage {
-                data: render
-                    .data
-                    .iter()
-                    .zip(&dir)
-                    .map(|(a, d)| a + s * d)
-                    .collect(),
-                ..render.clone()
-            };
-            coarse_pixel_l1(&img, &reference, &masks, 2.0, &mut vec![0.0; w * h * 3])
+            coarse_pixel_l1(
+                &nudged(&render, &dir, s),
+                &reference,
+                &masks,
+                2.0,
+                &mut vec![0.0; w * h * 3],
+            )
         };
         let eps = 1e-3f32;
         let fd = (at(eps) - at(-eps)) / (2.0 * f64::from(eps));

@@ -233,7 +233,11 @@ fn shade<T: Scalar>(
     let dot = |a: [T; 3], b: [f32; 3]| a[0] * T::c(b[0]) + a[1] * T::c(b[1]) + a[2] * T::c(b[2]);
     let one = T::c(1.0);
     let albedo = bc.map(|b| b.powf(GAMMA));
+    // Skipped when off: in the adjoint every operation costs a dual number.
     let ambient = |c: usize| {
+        if light.ambient == 0.0 {
+            return T::c(0.0);
+        }
         let reflected = (one - metal) * (albedo[c] + T::c(F0_DIELECTRIC)) + albedo[c] * metal;
         reflected * T::c(light.ambient)
     };
