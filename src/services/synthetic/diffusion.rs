@@ -10,18 +10,24 @@
 //! under the area lights of a random room ([`super::RoomLighting`]), with
 //! shadow rays against the mesh, plus ambient light; exposure is set from the
 //! object's brightness, as a photograph's would be. Finally the image is
-//! misaligned and colour-jittered ([`super::warp`]). The geometric normal is
-//! shaded without the material's normal map: the reference only needs to
-//! look like the material, not to be invertible.
+//! misaligned and colour-jittered ([`super::warp`]). The material's normal
+//! map bends the shading normal in the UV tangent frame of
+//! [`crate::export::tangents`] (the relighting renderer's): the backend stands
+//! in for a photograph of the material, which shows its relief (grout lines,
+//! weave, grain) as the rendered exemplars do, and a flat-shaded reference
+//! would make every relief material look plainer than its exemplar.
 
-use glam::{Vec2, Vec3};
+use glam::{Vec2, Vec3, Vec4};
 use image::{Rgb, RgbImage};
 use serde_json::json;
 
 use super::lighting::RoomLighting;
 use super::warp::{ColourJitter, Misalignment};
 use super::{PartTruth, ViewTruth};
-use crate::geometry::render::{orthonormal_basis, ray_offset, render_pixels, trace_gbuffer};
+use crate::export::tangents::vertex_tangents;
+use crate::geometry::render::{
+    SurfaceHit, orthonormal_basis, ray_offset, render_pixels, trace_gbuffer,
+};
 use crate::geometry::{Bvh, Camera, Mesh, Ray};
 use crate::material::graph::Maps;
 use crate::material::library::Library;
@@ -149,12 +155,13 @@ fn shade(
     lighting: &RoomLighting,
 ) -> Vec<Option<([f32; 3], f32)>> {
     let gbuffer = trace_gbuffer(mesh, bvh, camera);
+    let tangents = vertex_tangents(mesh);
     let eye = camera.eye;
     render_pixels(camera.width, camera.height, |x, y| {
         let hit = gbuffer.get(x, y)?;
         let material = materials.get(hit.part as usize)?;
         let surface = Surface::at(material, hit.uv);
-        let n = hit.shading_normal;
+        let n = bent_normal(mesh, &tangents, hit, surface.normal);
         let v = (eye - hit.position).normalize_or_zero();
         let origin = hit.position + hit.geometric_normal * ray_offset(hit);
         // A uniform environment reflects the diffuse albedo plus about F0.
@@ -178,25 +185,76 @@ fn shade(
                     let to_light = p - hit.position;
                     let d2 = to_light.length_squared();
                     let l = to_light / d2.sqrt();
-                    let n_dot_l = n.dot(l);
                     let cos_light = -l.dot(ln);
-                    if n_dot_l <= 0.0 || cos_light <= 0.0 || l.dot(hit.geometric_normal) <= 0.0 {
+                    if cos_light <= 0.0 || l.dot(hit.geometric_normal) <= 0.0 {
                         continue;
                     }
                     if bvh.occluded(&Ray::new(origin, l)) {
                         continue;
                     }
-                    let f = surface.brdf(n, v, l);
-                    let geometry = n_dot_l * cos_light * area / (d2 * samples);
-                    for k in 0..3 {
-                        radiance[k] += light.radiance[k] * f[k] * geometry;
+                    let solid = cos_light * area / (d2 * samples);
+                    // The meter sees the surface, not its relief.
+                    let meter = hit.shading_normal.dot(l).max(0.0) * solid;
+                    white += luma(light.radiance) * METER_ALBEDO / std::f32::consts::PI * meter;
+                    let n_dot_l = n.dot(l);
+                    if n_dot_l <= 0.0 {
+                        continue;
                     }
-                    white += luma(light.radiance) * METER_ALBEDO / std::f32::consts::PI * geometry;
+                    let f = surface.brdf(n, v, l);
+                    for k in 0..3 {
+                        radiance[k] += light.radiance[k] * f[k] * n_dot_l * solid;
+                    }
                 }
             }
         }
         Some((radiance, white))
     })
+}
+
+/// The shading normal at `hit` bent by the tangent-space normal `local`
+/// (OpenGL convention: x along +u, y along +v). The normal map cannot turn the
+/// surface away from the camera: a bent normal behind the geometric tangent
+/// plane, which the map's steepest slopes at grazing views would give, falls
+/// back to the unbent one.
+fn bent_normal(mesh: &Mesh, tangents: &[Vec4], hit: &SurfaceHit, local: [f32; 3]) -> Vec3 {
+    let n = hit.shading_normal;
+    let Some(tri) = mesh.triangles.get(hit.triangle as usize) else {
+        return n;
+    };
+    let corners = tri.map(|i| i as usize);
+    let weights = {
+        let Vec2 { x: u, y: v } = hit.barycentric;
+        [1.0 - u - v, u, v]
+    };
+    let t: Vec3 = corners
+        .iter()
+        .zip(weights)
+        .map(|(&c, w)| tangents[c].truncate() * w)
+        .sum();
+    let t = t - n * n.dot(t);
+    let t = if t.length_squared() > 1e-12 {
+        t.normalize()
+    } else {
+        orthonormal_basis(n).0
+    };
+    // `n` was turned to face the camera when the triangle is seen from
+    // behind; the bitangent keeps the v direction of the unturned frame.
+    let facing = if hit
+        .geometric_normal
+        .dot(mesh.face_normal(hit.triangle as usize))
+        < 0.0
+    {
+        -1.0
+    } else {
+        1.0
+    };
+    let b = n.cross(t) * (tangents[corners[0]].w * facing);
+    let bent = (t * local[0] + b * local[1] + n * local[2]).normalize_or_zero();
+    if bent.dot(hit.geometric_normal) > 0.0 {
+        bent
+    } else {
+        n
+    }
 }
 
 /// The material at one surface point.
@@ -205,6 +263,8 @@ struct Surface {
     albedo: [f32; 3],
     roughness: f32,
     metallic: f32,
+    /// Tangent-space normal of the normal map.
+    normal: [f32; 3],
 }
 
 impl Surface {
@@ -221,10 +281,13 @@ impl Surface {
         material.maps.roughness.sample(x, y, &mut rough);
         let mut metal = [0.0f32];
         material.maps.metallic.sample(x, y, &mut metal);
+        let mut normal = [0.0f32; 3];
+        material.maps.normal.sample(x, y, &mut normal);
         Self {
             albedo: base.map(|c| c.clamp(0.0, 1.0).powf(2.2)),
             roughness: rough[0].clamp(0.02, 1.0),
             metallic: metal[0].clamp(0.0, 1.0),
+            normal,
         }
     }
 
@@ -339,6 +402,7 @@ mod tests {
             albedo: [0.8, 0.5, 0.2],
             roughness: 0.5,
             metallic: 0.0,
+            normal: [0.0, 0.0, 1.0],
         };
         let n = Vec3::Z;
         let (v, l) = (
@@ -365,6 +429,77 @@ mod tests {
             assert!(*a < 1.0, "channel {k}: {a}");
             assert!(*a > f64::from(s.albedo[k]) * 0.9, "channel {k}: {a}");
         }
+    }
+
+    #[test]
+    fn normal_maps_bend_the_normal_along_the_uv_axes() {
+        // The cube's +z face has u along +x and v along +y.
+        let mesh = cube(0.4);
+        let bvh = Bvh::new(&mesh);
+        let camera = Camera::look_at(Vec3::new(0.0, 0.0, 3.0), Vec3::ZERO, 30.0, 33, 33);
+        let gbuffer = trace_gbuffer(&mesh, &bvh, &camera);
+        let hit = gbuffer.get(16, 16).unwrap();
+        assert!(hit.shading_normal.abs_diff_eq(Vec3::Z, 1e-5));
+        let tangents = vertex_tangents(&mesh);
+        let (s, c) = (0.6f32, 0.8f32);
+        let bent = |local| bent_normal(&mesh, &tangents, hit, local);
+        assert!(bent([s, 0.0, c]).abs_diff_eq(Vec3::new(s, 0.0, c), 1e-5));
+        assert!(bent([0.0, s, c]).abs_diff_eq(Vec3::new(0.0, s, c), 1e-5));
+        assert!(bent([0.0, 0.0, 1.0]).abs_diff_eq(Vec3::Z, 1e-5));
+        // A normal turned away from the camera is not used.
+        assert!(bent([1.0, 0.0, -0.2]).abs_diff_eq(Vec3::Z, 1e-5));
+    }
+
+    #[test]
+    fn relief_shows_in_the_reference() {
+        // A normal map of alternating slopes along u: without the normal map
+        // the render would be that of a flat material.
+        let mesh = cube(0.4);
+        let bvh = Bvh::new(&mesh);
+        let mut ridged = flat_material("cube", [0.6, 0.6, 0.6], 0.8, 0.0);
+        let n = 8;
+        ridged.maps.size = n;
+        ridged.maps.normal = Image::zeros(n, 3);
+        for (t, px) in ridged.maps.normal.data.chunks_mut(3).enumerate() {
+            let s = if (t % n) / 2 % 2 == 0 { 0.7f32 } else { -0.7 };
+            px.copy_from_slice(&[s, 0.0, (1.0 - s * s).sqrt()]);
+        }
+        let flat = flat_material("cube", [0.6, 0.6, 0.6], 0.8, 0.0);
+        // One light in front, to the side: every visible face gets some of it.
+        let position = Vec3::new(1.5, 1.2, 1.8);
+        let lighting = RoomLighting {
+            ambient: [0.02; 3],
+            lights: vec![super::super::lighting::AreaLight {
+                position: position.to_array(),
+                normal: (-position).normalize().to_array(),
+                size: 0.6,
+                radiance: [4.0; 3],
+            }],
+        };
+        let render = |m: &HiddenMaterial| {
+            render_clean(
+                &mesh,
+                &bvh,
+                std::slice::from_ref(m),
+                &front_camera(),
+                &lighting,
+            )
+        };
+        let (a, b) = (render(&ridged), render(&flat));
+        let ids = trace_gbuffer(&mesh, &bvh, &front_camera()).part_ids();
+        let diffs: Vec<i32> = a
+            .pixels()
+            .zip(b.pixels())
+            .zip(&ids)
+            .filter(|(_, id)| **id > 0)
+            .map(|((p, q), _)| i32::from(p.0[1]) - i32::from(q.0[1]))
+            .collect();
+        let changed = diffs.iter().filter(|&&d| d.abs() > 4).count();
+        assert!(
+            changed > diffs.len() / 2,
+            "{changed} of {} pixels changed",
+            diffs.len()
+        );
     }
 
     #[test]
