@@ -40,6 +40,7 @@ const ENERGY_RADIUS: usize = 8;
 #[derive(Debug, Clone)]
 pub struct Builtin {
     net: Network,
+    id: &'static str,
 }
 
 impl Default for Builtin {
@@ -51,6 +52,21 @@ impl Default for Builtin {
 impl Builtin {
     /// The extractor (its filters are drawn from [`BUILTIN_SEED`]).
     pub fn new() -> Self {
+        Self::build(true)
+    }
+
+    /// The same filters without the energy blurs: each layer's features are
+    /// its rectified responses, and the next layer starts from their average
+    /// pool, as in a plain random network. Every layer then describes the
+    /// image's structure at its own scale (a blur in the trunk leaves the
+    /// later layers only the slow variation of the first layer's energy),
+    /// and whoever compares the maps chooses how far to pool them (see
+    /// [`crate::features::matching::MatchParams::feature_window`]).
+    pub fn unpooled() -> Self {
+        Self::build(false)
+    }
+
+    fn build(energy_blur: bool) -> Self {
         let mut rng = Rng::new(BUILTIN_SEED);
         let mut ops = vec![Op::Normalize {
             mean: vec![0.5],
@@ -71,7 +87,9 @@ impl Builtin {
             let bias = (0..cout).map(|_| (rng.normal() * 0.3) as f32).collect();
             ops.push(Op::Conv(Conv::new(cin, cout, k, weight, bias)));
             ops.push(Op::Relu);
-            ops.push(Op::BoxBlur(ENERGY_RADIUS));
+            if energy_blur {
+                ops.push(Op::BoxBlur(ENERGY_RADIUS));
+            }
             taps.push((ops.len() - 1, format!("rf{}", i + 1)));
         }
         Self {
@@ -80,13 +98,18 @@ impl Builtin {
                 taps,
                 in_channels: 3,
             },
+            id: if energy_blur {
+                "builtin-random-filters-v3"
+            } else {
+                "builtin-random-filters-unpooled-v1"
+            },
         }
     }
 }
 
 impl FeatureExtractor for Builtin {
     fn id(&self) -> &str {
-        "builtin-random-filters-v3"
+        self.id
     }
 
     fn layer_names(&self) -> Vec<String> {
@@ -146,5 +169,41 @@ mod tests {
     #[test]
     fn backward_matches_finite_differences() {
         check_directional_derivative(&Builtin::new().net, &random_planar(3, 18, 16, 4), 5);
+        check_directional_derivative(&Builtin::unpooled().net, &random_planar(3, 18, 16, 4), 6);
+    }
+
+    #[test]
+    fn unpooled_features_are_the_responses_before_the_energy_blur() {
+        // Same filters: the first layer of the blurred bank is the unpooled
+        // first layer through the 17x17 box blur.
+        let img = random_planar(3, 40, 24, 2);
+        let (blurred, plain) = (Builtin::new(), Builtin::unpooled());
+        assert_ne!(blurred.id(), plain.id());
+        let (b, p) = (
+            blurred.features(&img).unwrap(),
+            plain.features(&img).unwrap(),
+        );
+        assert_eq!(
+            p.iter()
+                .map(|m| (m.channels, m.width, m.height))
+                .collect::<Vec<_>>(),
+            b.iter()
+                .map(|m| (m.channels, m.width, m.height))
+                .collect::<Vec<_>>()
+        );
+        let again = super::super::net::box_blur(&p[0], ENERGY_RADIUS);
+        let worst = again
+            .data
+            .iter()
+            .zip(&b[0].data)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(worst < 1e-5, "{worst}");
+        // Unblurred, the responses keep the image's pixel-scale structure.
+        let spread = |m: &Planar| {
+            let mean = m.data.iter().sum::<f32>() / m.data.len() as f32;
+            m.data.iter().map(|v| (v - mean).powi(2)).sum::<f32>() / m.data.len() as f32
+        };
+        assert!(spread(&p[1]) > 2.0 * spread(&b[1]));
     }
 }

@@ -71,17 +71,46 @@ pub const DEFAULT_WORK_SIZE: usize = 128;
 /// (top-1 39% / top-3 78% against 43% / 80% for one stop, 87 parts).
 pub const DEFAULT_EXPOSURE_RANGE: f64 = 2.0;
 
-/// Radius of the window feature maps are averaged over before they are
-/// compared ([`MatchParams::feature_window`]). Eq. 1 compares a crop with a
-/// rectangle placed at random, pixel by pixel, so a texture with structure
-/// wider than the features' receptive field (tiles, bricks, planks, veins)
-/// differs from itself at another phase by its own spatial variance, and a
-/// featureless material of the same mean colour beats it. Averaging the maps
-/// over a window keeps their local statistics and drops the phase. Off by
-/// default: on the synthetic Sweet Home 3D references (seeds 0-2, 87 parts)
-/// a radius of 4 measured the same as none and 8 a point or two worse, the
-/// built-in extractor's own 17-pixel windows already doing most of it.
+/// Radius, in working pixels, of the window feature maps are averaged over
+/// before they are compared ([`MatchParams::feature_window`]); 0 compares the
+/// extractor's maps as they are. Eq. 1 compares a crop with a rectangle placed
+/// at random, pixel by pixel, so a texture with structure wider than the
+/// features' windows differs from itself at another phase by its own spatial
+/// variance, and a plainer material of the same colour can beat it; averaging
+/// the maps keeps their local statistics and drops the phase. The window
+/// covers the same stretch of the crop on every layer (a layer at half
+/// resolution gets half the radius). Off by default, for extractors that pool
+/// themselves ([`crate::features::Builtin`]'s 17-pixel energy windows);
+/// `materials.match` pairs [`UNPOOLED_FEATURE_WINDOW`] with
+/// [`crate::features::Builtin::unpooled`].
 pub const DEFAULT_FEATURE_WINDOW: usize = 0;
+
+/// The window `materials.match` uses with the unpooled built-in filters.
+/// Measured on the synthetic Sweet Home 3D references (87 parts per three
+/// seeds, oracle agent): against the pooled built-in bank, radius 8 gave
+/// top-1 / top-3 52.9% / 86.2% for 51.7% / 83.9% on seeds 0-2 and 47.1% /
+/// 77.0% for 44.8% / 78.2% on held-out seeds 3-5; radius 16, 32 and 64 (the
+/// whole crop) lost top-3 step by step (81.6%, 79.3%, 81.6%) and 64 lost
+/// top-1 (47.1%). Wider windows do not help because the losses of the true
+/// material are higher at every scale and every window: what separates it
+/// from the winner is not placement but appearance: the colour of the room's
+/// lights on the object, and the exemplar light's hot spot on glossy ones.
+pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
+
+/// How far, as a linear factor either way, each colour channel of a
+/// rectangle may be moved relative to its luminance towards the crop's
+/// balance ([`MatchParams::cast_range`]). The backdrop shows a reference's
+/// overall colour cast, not that of the lights on the object: a room lit by
+/// warm lamps turns grey render yellow and white paper cream, where a
+/// beige material of the same texture family then wins. Allowing a bounded
+/// cast per rectangle discounts it, while hues further apart than the bound
+/// (terracotta against grey) still count. Off by default: on the synthetic
+/// Sweet Home 3D references 1.25 raised the category rate on seeds 0-2
+/// (85.1% against 79.3%) but not top-1 (50.6% against 51.7%), and on
+/// held-out seeds 3-5 it lost top-3 (73.6% against 78.2%): near-duplicates
+/// told apart by their tint (white against crumpled paper, kraft against
+/// corrugated board) lose what separates them.
+pub const DEFAULT_CAST_RANGE: f64 = 1.0;
 
 /// The display gamma of the exemplars (that of the exemplar renderer), used to
 /// move exposure in linear light.
@@ -112,6 +141,10 @@ pub struct MatchParams {
     /// Neutralise the reference's colour cast, measured on its backdrop (the
     /// image border), before matching.
     pub white_balance: bool,
+    /// Each rectangle's colour balance follows the crop's, every channel's
+    /// gain relative to luminance bounded by this factor either way (1: off).
+    /// See [`DEFAULT_CAST_RANGE`].
+    pub cast_range: f64,
     /// Pool features over the part's pixels only (see
     /// [`FeatureExtractor::masked_features`]) rather than over the masked image.
     pub masked_pooling: bool,
@@ -120,9 +153,10 @@ pub struct MatchParams {
     /// Weight of the colour term: the local mean colour of the part against
     /// the rectangle's, as one more layer of eq. 1's sum (0: off).
     pub colour_weight: f64,
-    /// Radius, in each layer's pixels, of a window over which every feature
-    /// map is averaged (over the part's pixels) before eq. 1's differences
-    /// (0: off). See [`DEFAULT_FEATURE_WINDOW`].
+    /// Radius, in working pixels, of a window over which every feature map
+    /// is averaged (over the part's pixels) before eq. 1's differences, the
+    /// same stretch of the crop on every layer (0: off). See
+    /// [`DEFAULT_FEATURE_WINDOW`].
     pub feature_window: usize,
 }
 
@@ -151,6 +185,7 @@ impl Default for MatchParams {
             work_size: DEFAULT_WORK_SIZE,
             exposure_range: DEFAULT_EXPOSURE_RANGE,
             white_balance: true,
+            cast_range: DEFAULT_CAST_RANGE,
             masked_pooling: true,
             normalisation: Normalisation::Layer,
             colour_weight: 0.0,
@@ -308,6 +343,8 @@ pub struct Query {
     pub layer_masks: Vec<Planar>,
     /// Mean linear luminance of C_ij under M'_ij.
     pub luminance: f64,
+    /// Mean linear colour of C_ij under M'_ij.
+    pub linear_colour: [f64; 3],
     /// Features of M'_ij * C_ij.
     pub features: Vec<Planar>,
     /// The local mean colour of C_ij under M'_ij (see `local_colour`).
@@ -367,6 +404,9 @@ impl MatchParams {
         }
         if !(self.alpha.is_finite() && self.alpha > 0.0) {
             return Err(MatchError::Params("`alpha` must be positive".into()));
+        }
+        if !(self.cast_range.is_finite() && self.cast_range >= 1.0) {
+            return Err(MatchError::Params("`cast_range` must be at least 1".into()));
         }
         if !(self.exposure_range.is_finite() && self.exposure_range >= 1.0) {
             return Err(MatchError::Params(
@@ -434,6 +474,7 @@ pub fn prepare_query(
     Ok(Query {
         bbox,
         luminance: masked_luminance(&crop, &crop_mask),
+        linear_colour: masked_linear_mean(&crop, &crop_mask),
         colour: local_colour(&crop, &crop_mask),
         features,
         layer_masks,
@@ -462,9 +503,19 @@ fn part_features(
             let m = mask
                 .resize(f.width, f.height)
                 .map_err(|_| MatchError::EmptyMask)?;
-            Ok(normalised_blur(&f, &m, params.feature_window))
+            let radius = window_radius(params.feature_window, f.width, mask.width);
+            Ok(normalised_blur(&f, &m, radius))
         })
         .collect()
+}
+
+/// A window radius of `radius` working pixels in a layer `layer_width`
+/// pixels wide (the crop being `work_width` wide): the same stretch of the
+/// image on every layer, and at least one pixel.
+fn window_radius(radius: usize, layer_width: usize, work_width: usize) -> usize {
+    ((radius * layer_width) as f64 / work_width.max(1) as f64)
+        .round()
+        .max(1.0) as usize
 }
 
 /// Radius, in working pixels, of the window of [`local_colour`]: that of
@@ -482,6 +533,54 @@ fn local_colour(image: &Planar, mask: &Planar) -> Planar {
 /// sRGB-ish `[0, 1]` to linear light.
 fn to_linear(v: f32) -> f32 {
     v.max(0.0).powf(GAMMA)
+}
+
+/// Mean linear colour of an RGB image under a weight mask.
+fn masked_linear_mean(image: &Planar, mask: &Planar) -> [f64; 3] {
+    let n = image.width * image.height;
+    let (mut sum, mut weight) = ([0.0f64; 3], 0.0f64);
+    for (i, &m) in mask.data[..n].iter().enumerate() {
+        if m <= 0.0 {
+            continue;
+        }
+        for (c, s) in sum.iter_mut().enumerate() {
+            *s += f64::from(m * to_linear(image.data[c * n + i]));
+        }
+        weight += f64::from(m);
+    }
+    if weight > 0.0 {
+        sum.map(|s| s / weight)
+    } else {
+        [0.0; 3]
+    }
+}
+
+/// Rec. 709 luminance of a linear colour.
+fn luma(c: [f64; 3]) -> f64 {
+    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+}
+
+/// Moves `rect`'s colour balance (in linear light) towards `target`'s, each
+/// channel's gain relative to luminance bounded by `range` either way, the
+/// luminance kept: the part of a colour cast that the backdrop did not
+/// reveal (see [`MatchParams::cast_range`]).
+fn balance_like(rect: &mut Planar, mask: &Planar, target: [f64; 3], range: f64) {
+    let current = masked_linear_mean(rect, mask);
+    let (lc, lt) = (luma(current), luma(target));
+    if range <= 1.0 || lc <= 0.0 || lt <= 0.0 || current.iter().any(|&c| c <= 0.0) {
+        return;
+    }
+    let raw: [f64; 3] =
+        std::array::from_fn(|c| ((target[c] / lt) / (current[c] / lc)).clamp(1.0 / range, range));
+    // Renormalised so that the mean luminance does not move.
+    let keep = lc / luma(std::array::from_fn(|c| raw[c] * current[c]));
+    let n = rect.width * rect.height;
+    for (c, plane) in rect.data.chunks_mut(n).enumerate() {
+        let g = (raw[c] * keep) as f32;
+        plane
+            .iter_mut()
+            .for_each(|v| *v = (to_linear(*v) * g).min(1.0).powf(1.0 / GAMMA));
+    }
 }
 
 /// Mean linear (Rec. 709) luminance of an RGB image under a weight mask.
@@ -655,6 +754,12 @@ pub fn material_loss(
             let mut rect = wrapped_window(level, lx, ly, lw, lh)
                 .resize(ww, wh)
                 .map_err(|_| MatchError::EmptyMask)?;
+            balance_like(
+                &mut rect,
+                &query.mask,
+                query.linear_colour,
+                params.cast_range,
+            );
             expose_like(
                 &mut rect,
                 &query.mask,
@@ -946,6 +1051,48 @@ mod tests {
         ] {
             assert_eq!(e.level_for(factor).1, want, "factor {factor}");
         }
+    }
+
+    #[test]
+    fn windows_cover_the_same_stretch_on_every_layer() {
+        assert_eq!(window_radius(8, 128, 128), 8);
+        assert_eq!(window_radius(8, 64, 128), 4);
+        assert_eq!(window_radius(8, 16, 128), 1);
+        // At least one pixel, however coarse the layer.
+        assert_eq!(window_radius(8, 5, 128), 1);
+    }
+
+    #[test]
+    fn colour_balance_follows_a_bounded_cast_and_keeps_luminance() {
+        let mask = Planar::from_fn(1, 8, 8, |_, x, _| if x < 6 { 1.0 } else { 0.0 });
+        let grey = Planar::from_fn(3, 8, 8, |_, _, _| 0.6);
+        let chroma = |c: [f64; 3]| c.map(|v| v / luma(c));
+        // A warm cast of 1.2 / 1.0 / 0.7 relative to luminance.
+        let warm = {
+            let g = masked_linear_mean(&grey, &mask);
+            let k = [1.2, 1.0, 0.7];
+            let c: [f64; 3] = std::array::from_fn(|i| g[i] * k[i]);
+            let l = luma(c) / luma(g);
+            c.map(|v| v / l)
+        };
+        let before = masked_luminance(&grey, &mask);
+        let mut rect = grey.clone();
+        balance_like(&mut rect, &mask, warm, 2.0);
+        let got = chroma(masked_linear_mean(&rect, &mask));
+        for (a, b) in got.iter().zip(chroma(warm)) {
+            assert!((a - b).abs() < 1e-3, "{got:?} against {:?}", chroma(warm));
+        }
+        assert!((masked_luminance(&rect, &mask) - before).abs() < 1e-3 * before);
+        // Bounded: blue may fall by at most 1/1.1 relative to the others' mean.
+        let mut rect = grey.clone();
+        balance_like(&mut rect, &mask, warm, 1.1);
+        let got = chroma(masked_linear_mean(&rect, &mask));
+        assert!(got[2] > 0.85 && got[2] < 1.0, "{got:?}");
+        assert!((masked_luminance(&rect, &mask) - before).abs() < 1e-3 * before);
+        // Off at 1.
+        let mut rect = grey.clone();
+        balance_like(&mut rect, &mask, warm, 1.0);
+        assert_eq!(rect, grey);
     }
 
     #[test]

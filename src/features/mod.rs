@@ -125,7 +125,7 @@ pub trait FeatureExtractor: Send + Sync {
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct FeatureSpec {
-    /// `builtin`, `vgg16` or `vgg19`.
+    /// `builtin`, `unpooled`, `vgg16` or `vgg19`.
     #[serde(default)]
     pub kind: FeatureKind,
     /// The weights file for VGG (safetensors or npz, torchvision names).
@@ -143,6 +143,8 @@ pub enum FeatureKind {
     /// The built-in random filter bank.
     #[default]
     Builtin,
+    /// The built-in filters without their energy blurs ([`Builtin::unpooled`]).
+    Unpooled,
     /// Pretrained VGG16.
     Vgg16,
     /// Pretrained VGG19.
@@ -154,6 +156,7 @@ impl FeatureSpec {
     pub fn build(&self) -> Result<Arc<dyn FeatureExtractor>, FeatureError> {
         let depth = match self.kind {
             FeatureKind::Builtin => return Ok(Arc::new(Builtin::new())),
+            FeatureKind::Unpooled => return Ok(Arc::new(Builtin::unpooled())),
             FeatureKind::Vgg16 => VggDepth::Vgg16,
             FeatureKind::Vgg19 => VggDepth::Vgg19,
         };

@@ -250,7 +250,7 @@ pub(crate) fn normalised_blur(x: &Planar, m: &Planar, r: usize) -> Planar {
 }
 
 /// Separable box filter with zero padding and a fixed `1 / (2r + 1)^2` weight.
-fn box_blur(x: &Planar, r: usize) -> Planar {
+pub(crate) fn box_blur(x: &Planar, r: usize) -> Planar {
     let (w, h) = (x.width, x.height);
     let norm = 1.0 / ((2 * r + 1) * (2 * r + 1)) as f32;
     let mut y = Planar::zeros(x.channels, w, h);

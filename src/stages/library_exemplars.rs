@@ -56,6 +56,8 @@ crate::stage_params! {
         pub tiles: u32 = DEFAULT_TILES,
         /// Radiance of a uniform environment added to the point light, relative to a white diffuse plane's (0: DiffMat's light alone).
         pub ambient: f32 = DEFAULT_AMBIENT,
+        /// Angle in degrees between the light and the camera axis (0: DiffMat's light at the camera; otherwise a distant light, see [`exemplar_light`]).
+        pub light_angle: f32 = 0.0,
         /// Only these categories (empty: all).
         pub categories: Vec<String> = Vec::new(),
     }
@@ -97,6 +99,12 @@ impl StageKind for LibraryExemplars {
                 params.ambient
             ));
         }
+        if !(params.light_angle.is_finite() && (0.0..=80.0).contains(&params.light_angle)) {
+            return Err(format!(
+                "param `light_angle` = {} should be in [0, 80] degrees",
+                params.light_angle
+            ));
+        }
         if params.tiles == 0 || params.size % params.tiles != 0 {
             return Err(format!(
                 "param `tiles` = {} should be at least 1 and divide `size` = {}",
@@ -113,10 +121,7 @@ impl StageKind for LibraryExemplars {
                 .map_err(|e| StageError::input(e.to_string()))?;
         }
         let out = ctx.output("exemplars")?;
-        let light = ExemplarLight {
-            ambient: params.ambient,
-            ..ExemplarLight::default()
-        };
+        let light = exemplar_light(params.ambient, params.light_angle);
         let mut index = Vec::new();
         for e in lib.materials() {
             let m = &e.graph.meta;
@@ -144,6 +149,39 @@ impl StageKind for LibraryExemplars {
             .map_err(|e| StageError::io(format!("cannot write `index.json`: {e}")))?;
         ctx.notes.insert("materials".into(), index.len().into());
         Ok(())
+    }
+}
+
+/// Distance of an off-axis exemplar light, in camera heights: far enough
+/// that it lights the plane almost uniformly, as a distant lamp would.
+const FAR_LIGHT: f32 = 40.0;
+
+/// The exemplar light: DiffMat's point light at the camera for `angle` 0,
+/// otherwise a distant light `angle` degrees off the camera axis, as bright
+/// at the plane's centre. At the camera the light's mirror reflection is the
+/// middle of the plane, so glossy materials and metals show a blown hot spot
+/// and are dark elsewhere, which no view of them in a room resembles; off
+/// axis by more than the plane's half-angle, the mirror point lies off the
+/// plane and a glossy material shows its colour and a sheen. Off by
+/// default: on the synthetic Sweet Home 3D references (seeds 0-2, 87 parts)
+/// 40 and 60 degrees raised top-3 (85.1% and 87.4% against 83.9%) but lost
+/// top-1 (42.5% against 51.7%): the oblique light also deepens every relief,
+/// which the references, lit by a room, show less.
+pub fn exemplar_light(ambient: f32, angle: f32) -> ExemplarLight {
+    let base = ExemplarLight {
+        ambient,
+        ..ExemplarLight::default()
+    };
+    if angle == 0.0 {
+        return base;
+    }
+    let h = base.camera_height;
+    let d = FAR_LIGHT * h;
+    let (sin, cos) = angle.to_radians().sin_cos();
+    ExemplarLight {
+        light_position: [-d * sin, 0.0, d * cos],
+        intensity: base.intensity.map(|i| i * d * d / (h * h * cos)),
+        ..base
     }
 }
 

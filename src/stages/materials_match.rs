@@ -35,7 +35,7 @@ use serde::{Deserialize, Serialize};
 
 use super::masks_align::{MasksIndex, find_file};
 use crate::features::matching::{self, Exemplar, MatchParams};
-use crate::features::{FeatureExtractor, FeatureSpec};
+use crate::features::{FeatureExtractor, FeatureKind, FeatureSpec};
 use crate::imaging::{self, Planar};
 use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKind};
 use crate::util::derive_seed;
@@ -54,12 +54,14 @@ crate::stage_params! {
         pub rectangles: usize = matching::DEFAULT_RECTANGLES,
         /// Longest side, in pixels, of the crop given to the feature extractor.
         pub work_size: usize = matching::DEFAULT_WORK_SIZE,
-        /// Feature extractor: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}` (`vgg19`; optional `layers`).
-        pub features: FeatureSpec = FeatureSpec::default(),
+        /// Feature extractor: `{kind = "unpooled"}` (the built-in random filters without their energy blurs, pooled by `feature_window`), `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}` (`vgg19`; optional `layers`).
+        pub features: FeatureSpec = FeatureSpec { kind: FeatureKind::Unpooled, ..FeatureSpec::default() },
         /// Each rectangle's linear exposure follows the crop's mean luminance by at most this factor either way (1: off).
         pub exposure_range: f64 = matching::DEFAULT_EXPOSURE_RANGE,
         /// Neutralise the reference's colour cast, read on its backdrop (the image border).
         pub white_balance: bool = true,
+        /// Each rectangle's colour balance follows the crop's, every channel's gain relative to luminance bounded by this factor either way (1: off).
+        pub cast_range: f64 = matching::DEFAULT_CAST_RANGE,
         /// Divide the exemplar light's fall-off out of the exemplars, so that a rectangle's brightness does not depend on where it lies (off: on the synthetic Sweet Home 3D references it measured a few parts in a hundred worse).
         pub flatten_exemplars: bool = false,
         /// Pool the features over the part's pixels only, not over the black around it.
@@ -68,8 +70,8 @@ crate::stage_params! {
         pub normalisation: matching::Normalisation = matching::Normalisation::Layer,
         /// Weight of the local-mean-colour term added to eq. 1's layers (0: off).
         pub colour_weight: f64 = 0.0,
-        /// Radius, in each layer's pixels, over which feature maps are averaged before they are compared (0: off).
-        pub feature_window: usize = matching::DEFAULT_FEATURE_WINDOW,
+        /// Radius, in working pixels, over which feature maps are averaged before they are compared, the same stretch of the crop on every layer (0: off; 8 suits `unpooled` features, 0 `builtin` ones, which pool themselves).
+        pub feature_window: usize = matching::UNPOOLED_FEATURE_WINDOW,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
     }
@@ -84,6 +86,7 @@ impl MaterialsMatchParams {
             work_size: self.work_size,
             exposure_range: self.exposure_range,
             white_balance: self.white_balance,
+            cast_range: self.cast_range,
             masked_pooling: self.masked_pooling,
             normalisation: self.normalisation,
             colour_weight: self.colour_weight,
@@ -309,7 +312,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
@@ -631,6 +634,6 @@ pub(crate) mod tests {
             (material(3).as_str(), parts[3]["source"].as_str()),
             ("steel", Some("unseen"))
         );
-        assert_eq!(out["features"], "builtin-random-filters-v3");
+        assert_eq!(out["features"], "builtin-random-filters-unpooled-v1");
     }
 }
