@@ -391,6 +391,17 @@ pub fn linear_to_srgb(l: f32) -> u8 {
     (s * 255.0).round() as u8
 }
 
+/// An 8-bit sRGB level to linear [0, 1]; the inverse of [`linear_to_srgb`]
+/// up to rounding.
+pub fn srgb_to_linear(level: u8) -> f32 {
+    let s = f32::from(level) / 255.0;
+    if s <= 0.040_45 {
+        s / 12.92
+    } else {
+        ((s + 0.055) / 1.055).powf(2.4)
+    }
+}
+
 /// Encodes an image as PNG bytes.
 pub fn encode_png<P, C>(image: &ImageBuffer<P, C>, name: &str) -> Result<Vec<u8>, GeometryError>
 where

@@ -52,7 +52,7 @@ impl StageKind for ReferencesGenerate {
     type Params = ReferencesParams;
 
     const KIND: &'static str = "references.generate";
-    const VERSION: u32 = 5;
+    const VERSION: u32 = 6;
     const DOC: &'static str = "Generates one reference image per selected view with a diffusion service: the front view from the item's prompt and its normal map, the other views also conditioned on the front reference. The `synthetic` service renders the mesh with hidden library materials instead and writes the ground truth to `truth`.";
     const SERVICE: Option<&'static str> = Some("diffusion");
 

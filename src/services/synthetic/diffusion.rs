@@ -26,7 +26,8 @@ use super::warp::{ColourJitter, Misalignment};
 use super::{PartTruth, ViewTruth};
 use crate::export::tangents::vertex_tangents;
 use crate::geometry::render::{
-    SurfaceHit, orthonormal_basis, ray_offset, render_pixels, trace_gbuffer,
+    SurfaceHit, linear_to_srgb, orthonormal_basis, ray_offset, render_pixels, srgb_to_linear,
+    trace_gbuffer,
 };
 use crate::geometry::{Bvh, Camera, Mesh, Ray};
 use crate::material::graph::Maps;
@@ -34,7 +35,9 @@ use crate::material::library::Library;
 use crate::services::config::SyntheticConfig;
 use crate::util::Rng;
 
-/// The plain light grey backdrop (sRGB) the positive prompt asks for.
+/// The plain light grey backdrop (sRGB) the positive prompt asks for, as it
+/// looks under white light; under a room's lights it takes their colour
+/// ([`backdrop`]).
 pub const BACKGROUND: Rgb<u8> = Rgb([200, 200, 200]);
 
 /// Side of the evaluated material maps.
@@ -330,12 +333,40 @@ pub fn render_clean(
         let (_, p90, _) = peaks.select_nth_unstable_by(at, f32::total_cmp);
         EXPOSURE_TARGET / p90.max(1e-6)
     };
+    let backdrop = backdrop(lighting);
     RgbImage::from_fn(camera.width, camera.height, |x, y| {
         match radiance[(y * camera.width + x) as usize] {
-            Some((c, _)) => Rgb(c.map(|v| crate::geometry::render::linear_to_srgb(v * exposure))),
-            None => BACKGROUND,
+            Some((c, _)) => Rgb(c.map(|v| linear_to_srgb(v * exposure))),
+            None => backdrop,
         }
     })
+}
+
+/// The backdrop under `lighting`: [`BACKGROUND`]'s grey in the colour of the
+/// light reaching the object (the irradiance at its centre, ambient
+/// included), at the same brightness. The backdrop stands in the room with the
+/// object, so a photograph shows the lights' colour cast on it as on the
+/// object; a backdrop that stayed neutral under warm lamps would hide the cast
+/// that a white balance reads from it.
+pub fn backdrop(lighting: &RoomLighting) -> Rgb<u8> {
+    let mut irradiance = lighting.ambient.map(|c| c * std::f32::consts::PI);
+    for light in &lighting.lights {
+        let p = Vec3::from_array(light.position);
+        let d2 = p.length_squared().max(1e-6);
+        let facing = (-p.normalize_or_zero())
+            .dot(Vec3::from_array(light.normal))
+            .max(0.0);
+        let solid = light.size * light.size * facing / d2;
+        for (e, l) in irradiance.iter_mut().zip(light.radiance) {
+            *e += l * solid;
+        }
+    }
+    let grey = 0.2126 * irradiance[0] + 0.7152 * irradiance[1] + 0.0722 * irradiance[2];
+    if grey <= 0.0 {
+        return BACKGROUND;
+    }
+    let level = srgb_to_linear(BACKGROUND[0]);
+    Rgb(irradiance.map(|c| linear_to_srgb(level * c / grey)))
 }
 
 /// One synthetic reference: the clean render of `camera` under random room
@@ -353,7 +384,7 @@ pub fn generate(
     let clean = render_clean(mesh, bvh, materials, camera, &lighting);
     let misalignment = Misalignment::sample(rng, config);
     let colour = ColourJitter::sample(rng, config);
-    let image = colour.apply(&misalignment.warp_rgb(&clean, BACKGROUND));
+    let image = colour.apply(&misalignment.warp_rgb(&clean, backdrop(&lighting)));
     (
         image,
         ViewTruth {
@@ -469,7 +500,7 @@ mod tests {
         let position = Vec3::new(1.5, 1.2, 1.8);
         let lighting = RoomLighting {
             ambient: [0.02; 3],
-            lights: vec![super::super::lighting::AreaLight {
+            lights: vec![super::super::AreaLight {
                 position: position.to_array(),
                 normal: (-position).normalize().to_array(),
                 size: 0.6,
@@ -503,13 +534,41 @@ mod tests {
     }
 
     #[test]
+    fn the_backdrop_takes_the_colour_of_the_lights_at_the_same_brightness() {
+        let lamp = |radiance: [f32; 3]| RoomLighting {
+            ambient: [0.0; 3],
+            lights: vec![super::super::AreaLight {
+                position: [0.0, 2.0, 0.0],
+                normal: [0.0, -1.0, 0.0],
+                size: 1.0,
+                radiance,
+            }],
+        };
+        let luminance = |p: Rgb<u8>| {
+            let l = p.0.map(srgb_to_linear);
+            0.2126 * l[0] + 0.7152 * l[1] + 0.0722 * l[2]
+        };
+        assert_eq!(backdrop(&lamp([3.0, 3.0, 3.0])), BACKGROUND);
+        let warm = backdrop(&lamp([4.0, 2.9, 1.7]));
+        assert!(warm[0] > BACKGROUND[0] && warm[2] < warm[1] && warm[1] < warm[0]);
+        let cool = backdrop(&lamp([2.8, 2.9, 3.0]));
+        assert!(cool[2] > cool[0]);
+        for p in [warm, cool] {
+            let ratio = luminance(p) / luminance(BACKGROUND);
+            assert!((ratio - 1.0).abs() < 0.02, "{p:?}: {ratio}");
+        }
+        // With no light at all the prompt's grey is kept.
+        assert_eq!(backdrop(&lamp([0.0; 3])), BACKGROUND);
+    }
+
+    #[test]
     fn a_lit_cube_shows_its_colour_on_the_backdrop() {
         let mesh = cube(0.4);
         let bvh = Bvh::new(&mesh);
         let red = flat_material("cube", [0.8, 0.1, 0.1], 0.7, 0.0);
         let lighting = RoomLighting::sample(&mut Rng::new(2), 3);
         let image = render_clean(&mesh, &bvh, &[red], &front_camera(), &lighting);
-        assert_eq!(*image.get_pixel(0, 0), BACKGROUND);
+        assert_eq!(*image.get_pixel(0, 0), backdrop(&lighting));
         let ids = trace_gbuffer(&mesh, &bvh, &front_camera()).part_ids();
         let object: Vec<&Rgb<u8>> = image
             .pixels()
@@ -571,9 +630,11 @@ mod tests {
         assert_eq!(truth.view, 3);
         // The recorded misalignment maps the clean render onto the reference.
         let clean = render_clean(&mesh, &bvh, &[grey], &camera, &truth.lighting);
-        let expected = truth
-            .colour
-            .apply(&truth.misalignment.warp_rgb(&clean, BACKGROUND));
+        let expected = truth.colour.apply(
+            &truth
+                .misalignment
+                .warp_rgb(&clean, backdrop(&truth.lighting)),
+        );
         assert_eq!(a, expected);
     }
 
