@@ -816,6 +816,7 @@ pub fn csv_rows(mesh: &str, report: &RecoverReport) -> Vec<String> {
 mod tests {
     use super::*;
     use crate::features::Builtin;
+    use crate::optim::prior::PriorOptions;
     use crate::render::shade::tests::three_part_cube;
 
     #[test]
@@ -876,6 +877,78 @@ mod tests {
         {
             assert!((h.fit_psnr - h.start_psnr).abs() < 1e-3, "{h:?}");
             assert!(w.fit_psnr > w.start_psnr + 6.0, "{w:?}");
+        }
+    }
+
+    #[test]
+    fn the_priors_put_a_cast_on_every_part_into_the_lights() {
+        // The hidden materials are the start's and the lights are jittered:
+        // the images alone cannot say whether the cast is the lights' or the
+        // materials', the priors put it where it is expected.
+        let mesh = three_part_cube();
+        let library = Library::embedded().unwrap();
+        let options = |prior: PriorOptions, stage1_lights| RecoverOptions {
+            assignments: vec![
+                ("a".into(), "painted_wood".into()),
+                ("b".into(), "white_abs".into()),
+                ("c".into(), "linen".into()),
+            ],
+            perturb: 0.0,
+            resolution: 64,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 32,
+                material_iters: 15,
+                joint_iters: 15,
+                uv_scale_factors: Vec::new(),
+                prior,
+                stage1_lights,
+                // Thirty iterations in all: steps large enough to get there.
+                light_lr: 0.1,
+                ..FitOptions::default()
+            },
+            ..RecoverOptions::default()
+        };
+        let light_error = |r: &RecoverReport| {
+            let errors: Vec<f32> = r
+                .true_lights
+                .iter()
+                .zip(&r.fitted_lights)
+                .flat_map(|(t, f)| (0..3).map(move |c| (f[c] / t[c]).ln().abs()))
+                .collect();
+            errors.iter().sum::<f32>() / errors.len() as f32
+        };
+        let none = PriorOptions {
+            weight: 0.0,
+            ..PriorOptions::default()
+        };
+        let free = recover(
+            &mesh,
+            &library,
+            &Builtin::new(),
+            &options(none, false),
+            |_, _| {},
+        );
+        let map = recover(
+            &mesh,
+            &library,
+            &Builtin::new(),
+            &options(PriorOptions::default(), true),
+            |_, _| {},
+        );
+        let (free, map) = (free.unwrap(), map.unwrap());
+        // Measured: the lights' mean log error halves, parameter errors
+        // fall by a sixth to three quarters, relit PSNR rises by 4-14 dB.
+        assert!(light_error(&map) < 0.6 * light_error(&free));
+        assert!(map.parts.iter().any(|p| p.view.is_some()));
+        for (f, m) in free
+            .parts
+            .iter()
+            .zip(&map.parts)
+            .filter(|(f, _)| f.view.is_some())
+        {
+            assert!(m.param_error < 0.9 * f.param_error, "{f:?} {m:?}");
+            assert!(m.relit_psnr > f.relit_psnr + 2.0, "{f:?} {m:?}");
         }
     }
 

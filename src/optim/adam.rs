@@ -43,6 +43,12 @@ impl Adam {
         }
     }
 
+    /// Forgets the moments of element `k` (after it was set from outside).
+    pub fn reset(&mut self, k: usize) {
+        self.m[k] = 0.0;
+        self.v[k] = 0.0;
+    }
+
     /// One step of size `lr` along `-grad`, then clamps into `bounds`.
     pub fn step(&mut self, x: &mut [f32], grad: &[f32], lr: f32, bounds: Option<(f32, f32)>) {
         debug_assert_eq!(x.len(), self.m.len());

@@ -102,6 +102,7 @@ pub fn bench_optimize(
             uv_scale_factors: Vec::new(),
             // Only the Adam iterations are timed.
             light_warmup_iters: 0,
+            placement_steps: 0,
             ..FitOptions::default()
         },
         ..RecoverOptions::default()
@@ -161,16 +162,22 @@ pub fn bench_optimize(
         let full = recover(mesh, library, extractor, &defaults, |_, _| {})?;
         let _ = writeln!(
             out,
-            "default fit: {} views at {}^2, {} + {} + {} iterations (lights, materials, both), {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations): fit {:.1} s ({:.1} s with references and relighting)",
+            "default fit: {} views at {}^2, {} + {} + {} iterations (lights alone, stage 1{}, stage 2), {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations), placement search of {} steps either way: fit {:.1} s ({:.1} s with references and relighting)",
             full.views.len(),
             defaults.resolution,
             defaults.fit.light_warmup_iters,
             defaults.fit.material_iters,
+            if defaults.fit.stage1_lights {
+                " with lights"
+            } else {
+                ""
+            },
             defaults.fit.joint_iters,
             defaults.fit.map_size,
             defaults.fit.uv_scale_factors.len(),
             defaults.fit.uv_scale_trials,
             defaults.fit.uv_scale_trial_iters,
+            defaults.fit.placement_steps,
             full.fit_time.as_secs_f64(),
             full.total_time.as_secs_f64()
         );

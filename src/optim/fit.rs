@@ -24,6 +24,8 @@ use super::adam::{Adam, AdamConfig};
 use super::loss::{
     LossTerms, LossWeights, ViewTarget, coarse_pixel_l1, combine, part_scores, view_loss,
 };
+use super::placement::search_placements;
+use super::prior::{self, PriorOptions};
 use super::schedule::Schedule;
 use crate::features::{FeatureError, FeatureExtractor};
 use crate::material::graph::{Graph, MapGrads};
@@ -74,6 +76,18 @@ pub struct FitOptions {
     /// longer side; it shrinks linearly to nothing by the end of stage 1
     /// (0: no coarse term).
     pub coarse_sigma: f32,
+    /// Weak priors toward the initial materials and lights (see
+    /// [`super::prior`]).
+    pub prior: PriorOptions,
+    /// Whether the lights move in stage 1 too (their step size then decays
+    /// over the whole fit; false: the paper's stage 1, lights held). The
+    /// UV-scale trial fits hold them either way.
+    pub stage1_lights: bool,
+    /// Moves of each placement param tried either way at the start of
+    /// stage 2 (see [`super::placement`]; 0: none).
+    pub placement_steps: usize,
+    /// Their size, in normalised units.
+    pub placement_step: f32,
 }
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
@@ -84,8 +98,15 @@ pub struct FitOptions {
 /// are off (see [`fit`] for what they trade; 20 iterations and a blur of
 /// 1/32 of the view, 8 pixels at 256^2, are the settings measured). A step
 /// of 0.01 in normalised units is a percent of
-/// each parameter's range; lights move ten times faster in log units (a step
-/// is 10% of intensity), since they start far from any reference's exposure.
+/// each parameter's range. Lights move from the first iteration, at 0.015
+/// in log units (1.5% of intensity a step, up to about a factor of 3 over
+/// the fit), under their prior (see [`fit`]): fast enough to take a cast of
+/// the recovery check's size (0.17 in log intensity) in stage 1, slow
+/// enough that a wrong material does not go into them first (at 0.1, the
+/// step of the paper's stage 2 measured before, it did: see the report of
+/// issue 5). Placements are tried a percent of their range apart (about a
+/// texel of a 128^2 map for a board a tile long), up to 0.12 either way:
+/// past the recovery check's perturbation of a tenth of the range.
 impl Default for FitOptions {
     fn default() -> Self {
         FitOptions {
@@ -93,7 +114,7 @@ impl Default for FitOptions {
             material_iters: 60,
             joint_iters: 60,
             material_lr: 0.01,
-            light_lr: 0.1,
+            light_lr: 0.015,
             schedule: Schedule::default(),
             adam: AdamConfig::default(),
             weights: LossWeights::default(),
@@ -104,6 +125,10 @@ impl Default for FitOptions {
             uv_scale_margin: 0.05,
             light_warmup_iters: 0,
             coarse_sigma: 0.0,
+            prior: PriorOptions::default(),
+            stage1_lights: true,
+            placement_steps: 12,
+            placement_step: 0.01,
         }
     }
 }
@@ -149,6 +174,7 @@ pub struct LossCurve {
     pub pixel: Vec<f64>,
     pub stat: Vec<f64>,
     pub gram: Vec<f64>,
+    pub prior: Vec<f64>,
 }
 
 impl LossCurve {
@@ -158,6 +184,7 @@ impl LossCurve {
         self.pixel.push(t.pixel);
         self.stat.push(t.stat);
         self.gram.push(t.gram);
+        self.prior.push(t.prior);
     }
 }
 
@@ -210,7 +237,7 @@ pub enum FitError {
 
 /// The [`part_scores`] of every part rendered with `textures` at `scales`
 /// in its own view (infinite for parts no view shows).
-fn score_parts(
+pub(super) fn score_parts(
     views: &[FitView],
     parts: &[FitPart],
     textures: &[Texture],
@@ -315,6 +342,8 @@ pub fn search_uv_scales(
         joint_iters: 0,
         uv_scale_factors: Vec::new(),
         light_warmup_iters: 0,
+        // Trial fits are scored under `radiance`, so they hold it.
+        stage1_lights: false,
         ..options.clone()
     };
     let trials_on = options.uv_scale_trials > 0 && options.uv_scale_trial_iters > 0;
@@ -405,22 +434,28 @@ pub fn search_uv_scales(
 /// Runs the fit; `progress(iteration, terms)` is called every iteration and
 /// stops the fit early (keeping the best iterate so far) by returning `false`.
 ///
-/// Two aids, both off by default: before the paper's two stages,
+/// The objective is eq. 2 plus the weak priors of [`super::prior`], so the
+/// fit is a MAP estimate. A per-channel scale of every light and its
+/// inverse on every albedo render alike (up to the weak white specular of
+/// dielectrics), so the images cannot say how a colour cast splits between
+/// lights and materials; if the materials went first with the lights held
+/// (the paper's stage 1), each part's albedo would take the whole cast, and
+/// a near-white part would show it under any other light. So, by default,
+/// the lights move in stage 1 too ([`FitOptions::stage1_lights`]): a cast
+/// on every part is cheaper in the lights' prior than in every part's,
+/// while one part's own colour stays its own, being cheaper there. Their
+/// steps are small ([`FitOptions::light_lr`]), because a start from a wrong
+/// material is explained faster by the lights (one step moves every pixel
+/// of a part) than by the material, and lights that took one part's colour
+/// then tint every other part. At the start of
+/// stage 2 the placement params are chosen by trial (see
+/// [`super::placement`]), with the materials and lights of stage 1.
+///
+/// Two aids are off by default. Before the paper's two stages,
 /// [`FitOptions::light_warmup_iters`] fit the lights alone to the references
-/// with the initial materials (stage 0).
-/// A per-channel scale of every light and its inverse on every albedo render
-/// alike (up to the weak white specular of dielectrics), so the images
-/// cannot say how a colour cast splits between lights and materials; if the
-/// materials go first (stage 1 holds the lights), each part's albedo takes
-/// the whole cast, and a near-white part then shows it under any other
-/// light. The initial materials are the better-known half of that split
-/// (the matched library materials, or in the recovery check a tenth of a
-/// range from the hidden ones), while the room's lights are a guess; so the
-/// lights take what the initial materials cannot explain, the UV-scale
-/// search and stage 1 start from them, and stage 2 refines both. When the
-/// initial material is a wrong one (another of its category), stage 0 turns
-/// the difference into wrong lights instead, which every other part then
-/// sees: that is why it is not on by default.
+/// with the initial materials (stage 0): when the initial material is a
+/// wrong one (another of its category), that turns the difference into
+/// wrong lights, which every other part then sees.
 ///
 /// With [`FitOptions::coarse_sigma`], stage 1's pixel-term gradient also
 /// gets a coarse copy of it ([`coarse_pixel_l1`], its blur fading out over
@@ -473,6 +508,11 @@ fn fit_dyn(
             expected: v.view.lights,
         });
     }
+    // The lights' prior is centred on the room's, before any stage 0.
+    let room_log: Vec<f32> = initial_radiance
+        .iter()
+        .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
+        .collect();
     let warmed;
     let initial_radiance =
         if options.light_warmup_iters > 0 && options.material_iters + options.joint_iters > 0 {
@@ -483,6 +523,7 @@ fn fit_dyn(
                 uv_scale_factors: Vec::new(),
                 light_warmup_iters: 0,
                 coarse_sigma: 0.0,
+                placement_steps: 0,
                 ..options.clone()
             };
             warmed = fit_dyn(
@@ -515,6 +556,7 @@ fn fit_dyn(
         })
         .collect();
     let total_params = flat.len();
+    let mut start_params = flat.clone();
     let mut log_light: Vec<f32> = initial_radiance
         .iter()
         .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
@@ -540,8 +582,33 @@ fn fit_dyn(
     let mut best_params = flat.clone();
     let mut best_light = log_light.clone();
     for it in 0..iters.max(1) {
-        let t0 = Instant::now();
         load_params(&mut graphs, &fitted, &ranges, &flat)?;
+        if it == options.material_iters && it > 0 && options.material_lr != 0.0 {
+            let moved = search_placements(
+                views,
+                parts,
+                &mut graphs,
+                &uv_scales,
+                &lights_from_log(&log_light),
+                extractor,
+                &options.weights,
+                (
+                    options.placement_steps,
+                    options.placement_step,
+                    options.map_size,
+                ),
+            )?;
+            for (k, &p) in fitted.iter().enumerate() {
+                let values = graphs[p].params();
+                for &i in &moved[p] {
+                    let j = ranges[k].start + i;
+                    flat[j] = values[i];
+                    start_params[j] = values[i];
+                    adam_m.reset(j);
+                }
+            }
+        }
+        let t0 = Instant::now();
         let evaluated: Vec<Option<(Texture, crate::material::graph::Tape)>> = (0..parts.len())
             .map(|p| {
                 parts[p].view.map(|_| {
@@ -597,7 +664,17 @@ fn fit_dyn(
                 }
             }
         }
-        let (terms, d_images) = combine(&losses, pairs, &options.weights);
+        let (mut terms, d_images) = combine(&losses, pairs, &options.weights);
+        let mut g_flat = vec![0.0f32; total_params];
+        let mut g_prior_light = vec![0.0f32; log_light.len()];
+        terms.prior = prior::gaussian(
+            &flat,
+            &start_params,
+            options.prior.material_sigma,
+            options.prior.weight,
+            &mut g_flat,
+        ) + prior::lights(&log_light, &room_log, &options.prior, &mut g_prior_light);
+        terms.total += terms.prior;
         let t3 = Instant::now();
         timings.materials += t1 - t0;
         timings.shading += t2 - t1;
@@ -621,7 +698,6 @@ fn fit_dyn(
         for ((v, s), d) in views.iter().zip(&shaded).zip(&d_images) {
             grads.add(s.backward(&v.view, &materials, d));
         }
-        let mut g_flat = vec![0.0f32; total_params];
         // With the materials held (stage 0), their adjoints are not needed.
         let fitted_materials = if options.material_lr != 0.0 {
             &fitted[..]
@@ -637,23 +713,29 @@ fn fit_dyn(
                 texture.grads_to_maps(buf)
             };
             let g = graphs[p].backward(tape, &map_grads);
-            g_flat[ranges[k].clone()].copy_from_slice(&g);
+            for (a, b) in g_flat[ranges[k].clone()].iter_mut().zip(&g) {
+                *a += b;
+            }
         }
         timings.backward += t3.elapsed();
         let lr = options.material_lr * options.schedule.factor(it, iters);
         adam_m.step(&mut flat, &g_flat, lr, Some((0.0, 1.0)));
-        if it >= options.material_iters {
+        if it >= options.material_iters || options.stage1_lights {
             // d/d log I = I d/dI.
             let g_log: Vec<f32> = grads
                 .lights
                 .iter()
                 .zip(&radiance)
                 .flat_map(|(g, r)| [0, 1, 2].map(|c| (g[c] * f64::from(r[c])) as f32))
+                .zip(&g_prior_light)
+                .map(|(g, p)| g + p)
                 .collect();
-            let lr = options.light_lr
-                * options
-                    .schedule
-                    .factor(it - options.material_iters, options.joint_iters);
+            let (i, n) = if options.stage1_lights {
+                (it, iters)
+            } else {
+                (it - options.material_iters, options.joint_iters)
+            };
+            let lr = options.light_lr * options.schedule.factor(i, n);
             adam_l.step(&mut log_light, &g_log, lr, Some((-20.0, 20.0)));
         }
     }

@@ -76,6 +76,9 @@ pub struct LossTerms {
     pub pixel: f64,
     pub stat: f64,
     pub gram: f64,
+    /// The fit's priors ([`super::prior`]; 0 from [`combine`], which sees
+    /// only images).
+    pub prior: f64,
 }
 
 /// A binary mask of one part in one view, with its bounding box.

@@ -70,6 +70,7 @@ use crate::material::library::Library;
 use crate::optim::adam::AdamConfig;
 use crate::optim::fit::{DEFAULT_UV_SCALE_FACTORS, FitOptions, FitPart, FitView, fit};
 use crate::optim::loss::{DEFAULT_GRAM_SIZE, LossWeights, PartMask, ViewTarget, masked_psnr};
+use crate::optim::prior::PriorOptions;
 use crate::optim::schedule::Schedule;
 use crate::optim::uv_scale::uv_scale_from_match;
 use crate::render::prepare::RenderOptions;
@@ -91,7 +92,7 @@ crate::stage_params! {
         pub map_size: usize = FitOptions::default().map_size,
         /// Stage 0 iterations before the paper's two: lights only, with the matched materials.
         pub light_warmup_iters: usize = FitOptions::default().light_warmup_iters,
-        /// Stage 1 iterations: materials only, lights fixed (section 3.5).
+        /// Stage 1 iterations: materials (section 3.5), and lights unless `stage1_lights` is false.
         pub material_iters: usize = FitOptions::default().material_iters,
         /// Stage 2 iterations: materials and light intensities jointly (section 3.5).
         pub joint_iters: usize = FitOptions::default().joint_iters,
@@ -107,6 +108,15 @@ crate::stage_params! {
         pub weights: LossWeights = LossWeights::default(),
         /// Blur of stage 1's coarse pixel term at its start, in view sides (fades to 0 over stage 1; 0: off).
         pub coarse_sigma: f32 = FitOptions::default().coarse_sigma,
+        /// Weak priors toward the matched materials and the room's lights: `{weight, material_sigma, light_level_sigma, light_colour_sigma}` (weight 0: none).
+        pub prior: PriorOptions = PriorOptions::default(),
+        /// Whether the lights move in stage 1 as well.
+        /// Whether the lights move in stage 1 too (false: held, as in the paper).
+        pub stage1_lights: bool = FitOptions::default().stage1_lights,
+        /// Moves of each placement param (a pattern's `offset` or `phase`) tried either way at the start of stage 2; 0: none.
+        pub placement_steps: usize = FitOptions::default().placement_steps,
+        /// Their size, in normalised units.
+        pub placement_step: f32 = FitOptions::default().placement_step,
         /// Longer side of the masked crops whose CNN features L_gram compares.
         pub gram_size: usize = DEFAULT_GRAM_SIZE,
         /// Feature extractor of L_gram: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}`.
@@ -148,6 +158,10 @@ impl MaterialsOptimizeParams {
             uv_scale_margin: self.uv_scale_margin,
             light_warmup_iters: self.light_warmup_iters,
             coarse_sigma: self.coarse_sigma,
+            prior: self.prior,
+            stage1_lights: self.stage1_lights,
+            placement_steps: self.placement_steps,
+            placement_step: self.placement_step,
         }
     }
 }
@@ -261,8 +275,9 @@ impl StageKind for MaterialsOptimize {
     type Params = MaterialsOptimizeParams;
 
     const KIND: &'static str = "materials.optimize";
-    const VERSION: u32 = 2;
-    const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); Adam, stage 1 materials only, stage 2 materials and lights; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
+    // 3: weak priors, lights in stage 1, the placement search.
+    const VERSION: u32 = 3;
+    const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); weak Gaussian priors toward the matched materials and the room's lights (a MAP fit, so that a colour cast the images cannot place is split by what is expected); Adam, stage 1 materials and (at small steps) lights, stage 2 both, the patterns' offsets and phases chosen by trial at the start of stage 2; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
         Some(vec![
