@@ -162,17 +162,17 @@ pub fn bench_optimize(
         let full = recover(mesh, library, extractor, &defaults, |_, _| {})?;
         let _ = writeln!(
             out,
-            "default fit: {} views at {}^2, {} + {} + {} iterations (lights alone, stage 1{}, stage 2), {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations), placement search of {} steps either way: fit {:.1} s ({:.1} s with references and relighting)",
+            "default fit: {} views at {}^2, {} + {} + {} iterations (lights alone, stage 1, stage 2; stage 1{}), {}^2 maps, UV-scale search over {} factors ({} trials of {} iterations), placement search of {} steps either way: fit {:.1} s ({:.1} s with references and relighting)",
             full.views.len(),
             defaults.resolution,
             defaults.fit.light_warmup_iters,
             defaults.fit.material_iters,
+            defaults.fit.joint_iters,
             if defaults.fit.stage1_lights {
                 " with lights"
             } else {
                 ""
             },
-            defaults.fit.joint_iters,
             defaults.fit.map_size,
             defaults.fit.uv_scale_factors.len(),
             defaults.fit.uv_scale_trials,
