@@ -492,14 +492,20 @@ fn bad_manifest_lines_fail_alone() {
     assert!(errors.contains("items.jsonl:3"), "{errors}");
 }
 
+/// The interrupt is sent once a stage is running (each stage marks its start
+/// in `started/`), not after a fixed delay: on a loaded machine the run may
+/// not have reached its stages, or installed its handler, by then.
 #[test]
 fn ctrl_c_stops_cleanly_and_the_rerun_completes() {
     let project = Project::new();
     project.manifest("items.jsonl", 6);
+    let started = project.path("started");
+    std::fs::create_dir_all(&started).unwrap();
     project.file(
         "wf.toml",
         &format!(
-            "{HEADER}\n[stage.a]\nkind = \"command\"\nparams = {{ argv = [\"sh\", \"-c\", \"sleep 0.3; echo {{item.id}} > {{output.r}}\"], outputs = [\"r\"] }}\n"
+            "{HEADER}\n[stage.a]\nkind = \"command\"\nparams = {{ argv = [\"sh\", \"-c\", \"touch {}/{{item.id}}; sleep 1; echo {{item.id}} > {{output.r}}\"], outputs = [\"r\"] }}\n",
+            started.display()
         ),
     );
     let child = project
@@ -508,7 +514,11 @@ fn ctrl_c_stops_cleanly_and_the_rerun_completes() {
         .stderr(std::process::Stdio::piped())
         .spawn()
         .unwrap();
-    std::thread::sleep(Duration::from_millis(150));
+    let deadline = std::time::Instant::now() + Duration::from_secs(60);
+    while std::fs::read_dir(&started).unwrap().next().is_none() {
+        assert!(std::time::Instant::now() < deadline, "no stage started");
+        std::thread::sleep(Duration::from_millis(10));
+    }
     let status = std::process::Command::new("kill")
         .args(["-INT", &child.id().to_string()])
         .status()
