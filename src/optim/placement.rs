@@ -33,7 +33,7 @@ pub fn placement_params(graph: &Graph) -> Vec<usize> {
 
 /// Moves each fitted part's placement params, one at a time, by `k * step`
 /// for `k` up to `steps` either way, and keeps the value of lowest pixel
-/// and statistics score ([`score_parts`] in the part's own view, with
+/// and statistics score ([`super::loss::part_scores`] in the part's own view, with
 /// `radiance`). Parts are scored from the same renders (their masks do not
 /// overlap, so their scores do not depend on each other). Returns, per
 /// part, the indices of the params it moved.
