@@ -839,6 +839,28 @@ mod tests {
         assert!(pick_held_out(&pool, &fitted, 50, 0).contains(&3));
     }
 
+    /// The three-part cube with painted wood, white ABS and `third`, the
+    /// hidden materials the start's, at 64^2 with 32^2 maps and no UV-scale
+    /// search; `fit` gives the rest of the fit.
+    fn cube_options(third: &str, fit: FitOptions) -> RecoverOptions {
+        RecoverOptions {
+            assignments: vec![
+                ("a".into(), "painted_wood".into()),
+                ("b".into(), "white_abs".into()),
+                ("c".into(), third.into()),
+            ],
+            perturb: 0.0,
+            resolution: 64,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 32,
+                uv_scale_factors: Vec::new(),
+                ..fit
+            },
+            ..RecoverOptions::default()
+        }
+    }
+
     #[test]
     fn stage_zero_explains_a_colour_cast_by_the_lights() {
         // The hidden materials are the start's, so the start's error is the
@@ -846,24 +868,16 @@ mod tests {
         // the fit changed is stage 0's lights.
         let mesh = three_part_cube();
         let library = Library::embedded().unwrap();
-        let options = |warmup| RecoverOptions {
-            assignments: vec![
-                ("a".into(), "painted_wood".into()),
-                ("b".into(), "white_abs".into()),
-                ("c".into(), "walnut".into()),
-            ],
-            perturb: 0.0,
-            resolution: 64,
-            held_out_views: 1,
-            fit: FitOptions {
-                map_size: 32,
-                material_iters: 1,
-                joint_iters: 0,
-                uv_scale_factors: Vec::new(),
-                light_warmup_iters: warmup,
-                ..FitOptions::default()
-            },
-            ..RecoverOptions::default()
+        let options = |warmup| {
+            cube_options(
+                "walnut",
+                FitOptions {
+                    material_iters: 1,
+                    joint_iters: 0,
+                    light_warmup_iters: warmup,
+                    ..FitOptions::default()
+                },
+            )
         };
         let held = recover(&mesh, &library, &Builtin::new(), &options(0), |_, _| {}).unwrap();
         let warmed = recover(&mesh, &library, &Builtin::new(), &options(30), |_, _| {}).unwrap();
@@ -887,27 +901,19 @@ mod tests {
         // materials', the priors put it where it is expected.
         let mesh = three_part_cube();
         let library = Library::embedded().unwrap();
-        let options = |prior: PriorOptions, stage1_lights| RecoverOptions {
-            assignments: vec![
-                ("a".into(), "painted_wood".into()),
-                ("b".into(), "white_abs".into()),
-                ("c".into(), "linen".into()),
-            ],
-            perturb: 0.0,
-            resolution: 64,
-            held_out_views: 1,
-            fit: FitOptions {
-                map_size: 32,
-                material_iters: 15,
-                joint_iters: 15,
-                uv_scale_factors: Vec::new(),
-                prior,
-                stage1_lights,
-                // Thirty iterations in all: steps large enough to get there.
-                light_lr: 0.1,
-                ..FitOptions::default()
-            },
-            ..RecoverOptions::default()
+        let options = |prior: PriorOptions, stage1_lights| {
+            cube_options(
+                "linen",
+                FitOptions {
+                    material_iters: 15,
+                    joint_iters: 15,
+                    prior,
+                    stage1_lights,
+                    // Thirty iterations in all: steps large enough to get there.
+                    light_lr: 0.1,
+                    ..FitOptions::default()
+                },
+            )
         };
         let light_error = |r: &RecoverReport| {
             let errors: Vec<f32> = r

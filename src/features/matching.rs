@@ -565,9 +565,12 @@ fn luma(c: [f64; 3]) -> f64 {
 /// luminance kept: the part of a colour cast that the backdrop did not
 /// reveal (see [`MatchParams::cast_range`]).
 fn balance_like(rect: &mut Planar, mask: &Planar, target: [f64; 3], range: f64) {
+    if range <= 1.0 {
+        return;
+    }
     let current = masked_linear_mean(rect, mask);
     let (lc, lt) = (luma(current), luma(target));
-    if range <= 1.0 || lc <= 0.0 || lt <= 0.0 || current.iter().any(|&c| c <= 0.0) {
+    if lc <= 0.0 || lt <= 0.0 || current.iter().any(|&c| c <= 0.0) {
         return;
     }
     let raw: [f64; 3] =

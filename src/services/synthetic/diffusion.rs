@@ -173,7 +173,6 @@ fn shade(
             let a = surface.albedo[k];
             lighting.ambient[k] * ((1.0 - m) * a + 0.04 * (1.0 - m) + a * m)
         });
-        let luma = |c: [f32; 3]| 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
         let mut white = METER_ALBEDO * luma(lighting.ambient);
         for light in &lighting.lights {
             let ln = Vec3::from_array(light.normal);
@@ -342,6 +341,11 @@ pub fn render_clean(
     })
 }
 
+/// Rec. 709 luminance of a linear colour.
+fn luma(c: [f32; 3]) -> f32 {
+    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+}
+
 /// The backdrop under `lighting`: [`BACKGROUND`]'s grey in the colour of the
 /// light reaching the object (the irradiance at its centre, ambient
 /// included), at the same brightness. The backdrop stands in the room with the
@@ -361,7 +365,7 @@ pub fn backdrop(lighting: &RoomLighting) -> Rgb<u8> {
             *e += l * solid;
         }
     }
-    let grey = 0.2126 * irradiance[0] + 0.7152 * irradiance[1] + 0.0722 * irradiance[2];
+    let grey = luma(irradiance);
     if grey <= 0.0 {
         return BACKGROUND;
     }
@@ -544,10 +548,7 @@ mod tests {
                 radiance,
             }],
         };
-        let luminance = |p: Rgb<u8>| {
-            let l = p.0.map(srgb_to_linear);
-            0.2126 * l[0] + 0.7152 * l[1] + 0.0722 * l[2]
-        };
+        let luminance = |p: Rgb<u8>| luma(p.0.map(srgb_to_linear));
         assert_eq!(backdrop(&lamp([3.0, 3.0, 3.0])), BACKGROUND);
         let warm = backdrop(&lamp([4.0, 2.9, 1.7]));
         assert!(warm[0] > BACKGROUND[0] && warm[2] < warm[1] && warm[1] < warm[0]);
