@@ -112,10 +112,6 @@ pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
 /// corrugated board) lose what separates them.
 pub const DEFAULT_CAST_RANGE: f64 = 1.0;
 
-/// The display gamma of the exemplars (that of the exemplar renderer), used to
-/// move exposure in linear light.
-const GAMMA: f32 = 2.2;
-
 /// Bounds of the white-balance gains read from the backdrop: a backdrop further
 /// from grey than this is taken as coloured on purpose, not as a colour cast.
 const WHITE_BALANCE_LIMITS: (f32, f32) = (0.8, 1.25);
@@ -328,7 +324,7 @@ pub fn flatten_point_light(image: &Planar) -> Planar {
         / (w * h).max(1) as f64;
     Planar::from_fn(image.channels, w, h, |c, x, y| {
         let gain = (mean / falloff(x, y)) as f32;
-        (to_linear(image.data[(c * h + y) * w + x]) * gain).powf(1.0 / GAMMA)
+        to_display(to_linear(image.data[(c * h + y) * w + x]) * gain)
     })
 }
 
@@ -457,7 +453,7 @@ pub fn prepare_query(
         for (plane, g) in full.data.chunks_mut(full.width * full.height).zip(gains) {
             plane
                 .iter_mut()
-                .for_each(|v| *v = (to_linear(*v) * g).min(1.0).powf(1.0 / GAMMA));
+                .for_each(|v| *v = to_display(to_linear(*v) * g));
         }
     }
     let crop = full.crop(bbox).map_err(|_| MatchError::EmptyMask)?;
@@ -530,9 +526,27 @@ fn local_colour(image: &Planar, mask: &Planar) -> Planar {
     normalised_blur(image, mask, COLOUR_RADIUS)
 }
 
-/// sRGB-ish `[0, 1]` to linear light.
+/// A display value in `[0, 1]` to linear light, by the sRGB curve: the
+/// encoding of photographs, of the synthetic references and of
+/// `library.exemplars`' renders.
 fn to_linear(v: f32) -> f32 {
-    v.max(0.0).powf(GAMMA)
+    let v = v.clamp(0.0, 1.0);
+    if v <= 0.040_45 {
+        v / 12.92
+    } else {
+        ((v + 0.055) / 1.055).powf(2.4)
+    }
+}
+
+/// Linear light to an sRGB display value, clipped at white: the inverse of
+/// [`to_linear`].
+fn to_display(l: f32) -> f32 {
+    let l = l.clamp(0.0, 1.0);
+    if l <= 0.003_130_8 {
+        12.92 * l
+    } else {
+        1.055 * l.powf(1.0 / 2.4) - 0.055
+    }
 }
 
 /// Mean linear colour of an RGB image under a weight mask.
@@ -582,7 +596,7 @@ fn balance_like(rect: &mut Planar, mask: &Planar, target: [f64; 3], range: f64) 
         let g = (raw[c] * keep) as f32;
         plane
             .iter_mut()
-            .for_each(|v| *v = (to_linear(*v) * g).min(1.0).powf(1.0 / GAMMA));
+            .for_each(|v| *v = to_display(to_linear(*v) * g));
     }
 }
 
@@ -640,7 +654,7 @@ fn expose_like(rect: &mut Planar, mask: &Planar, target: f64, range: f64) {
     let gain = (target / current).clamp(1.0 / range, range) as f32;
     rect.data
         .iter_mut()
-        .for_each(|v| *v = (to_linear(*v) * gain).min(1.0).powf(1.0 / GAMMA));
+        .for_each(|v| *v = to_display(to_linear(*v) * gain));
 }
 
 /// Eq. 1's distance restricted to the part: per layer, the squared
@@ -1099,6 +1113,19 @@ mod tests {
     }
 
     #[test]
+    fn display_values_follow_the_srgb_curve() {
+        // The 8-bit sRGB levels of the geometry renderer, which encodes the references.
+        for level in [0u8, 5, 10, 11, 60, 128, 200, 255] {
+            let v = f32::from(level) / 255.0;
+            let want = crate::geometry::render::srgb_to_linear(level);
+            assert!((to_linear(v) - want).abs() < 1e-6, "{level}");
+            assert!((to_display(to_linear(v)) - v).abs() < 1e-5, "{level}");
+        }
+        // Clipped at white and at black.
+        assert!((to_display(1.5) - 1.0).abs() < 1e-6 && to_display(-0.1) == 0.0);
+    }
+
+    #[test]
     fn work_size_bounds_crops_and_keeps_aspect() {
         let r = |w, h| Rect {
             x: 0,
@@ -1129,7 +1156,7 @@ mod tests {
             }
             p
         };
-        let lum = |v: f32| f64::from(v.powf(GAMMA));
+        let lum = |v: f32| f64::from(to_linear(v));
         assert!((masked_luminance(&grey(0.5), &mask) - lum(0.5)).abs() < 1e-6);
         // Half the luminance is within two stops: matched exactly.
         let mut rect = grey(0.5);
@@ -1159,7 +1186,7 @@ mod tests {
             }
         }
         let g = backdrop_gains(&img);
-        let balanced: Vec<f32> = (0..3).map(|c| backdrop[c].powf(GAMMA) * g[c]).collect();
+        let balanced: Vec<f32> = (0..3).map(|c| to_linear(backdrop[c]) * g[c]).collect();
         assert!((balanced[0] - balanced[1]).abs() < 1e-4, "{balanced:?}");
         assert!((balanced[1] - balanced[2]).abs() < 1e-4, "{balanced:?}");
         assert!(g[0] < 1.0 && g[1] > 1.0);
@@ -1385,10 +1412,10 @@ mod tests {
             "fabric",
             stripes(8.0, 0.0, [0.95, 0.9, 0.85]),
         );
-        let dim_colour = [0.95f32, 0.9, 0.85].map(|c| (c.powf(GAMMA) / 2.0).powf(1.0 / GAMMA));
+        let dim_colour = [0.95f32, 0.9, 0.85].map(|c| to_display(to_linear(c) / 2.0));
         let dim = Exemplar::new("dim_checker", "fabric", checker(32, dim_colour));
-        let dark = stripes(8.0, 0.0, [0.95, 0.9, 0.85])
-            .map_data(|v| (v.powf(GAMMA) / 2.0).powf(1.0 / GAMMA));
+        let dark =
+            stripes(8.0, 0.0, [0.95, 0.9, 0.85]).map_data(|v| to_display(to_linear(v) / 2.0));
         let (img, mask) = reference(&dark, 256.0);
         let builtin = Builtin::new();
         let lib = [bright, dim];

@@ -294,6 +294,20 @@ pub fn render_exemplar(maps: &Maps, light: &ExemplarLight) -> Image {
     })
 }
 
+/// The linear radiance that [`render_exemplar`] displays, before its shoulder
+/// and gamma: for callers that add up several lights or tone-map the render
+/// as another image was (`library.exemplars`).
+pub fn exemplar_radiance(maps: &Maps, light: &ExemplarLight) -> Image {
+    let n = maps.size;
+    Image::from_rows(n, 3, |j, row| {
+        for i in 0..n {
+            let (bc, nrm, r, m) = pixel_inputs(maps, j * n + i);
+            let rad = shade(light, plane_point(light, i, j, n), bc, nrm, r, m);
+            row[i * 3..i * 3 + 3].copy_from_slice(&rad);
+        }
+    })
+}
+
 /// The adjoint of [`render_exemplar`]: gradients w.r.t. the maps from the
 /// gradient `d_image` w.r.t. the rendered pixels.
 pub fn render_exemplar_adjoint(maps: &Maps, light: &ExemplarLight, d_image: &Image) -> MapGrads {

@@ -52,14 +52,14 @@ const PARAM_JITTER: f64 = 0.04;
 const LIGHT_GRID: u32 = 2;
 
 /// Albedo of the white diffuse reference surface the exposure is metered on.
-const METER_ALBEDO: f32 = 0.8;
+pub const METER_ALBEDO: f32 = 0.8;
 
 /// The linear value the bright end (90th percentile) of the object would have
 /// if it were painted [`METER_ALBEDO`] white. Metering on that, rather than on
 /// the rendered colours, keeps the exposure independent of the materials, as a
 /// photographer's incident-light meter does: a black marble top stays black
 /// instead of being brightened to grey.
-const EXPOSURE_TARGET: f32 = 0.75;
+pub const EXPOSURE_TARGET: f32 = 0.75;
 
 /// A part's hidden material, evaluated.
 #[derive(Debug, Clone)]
