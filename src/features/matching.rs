@@ -62,9 +62,9 @@ pub const DEFAULT_WORK_SIZE: usize = 128;
 
 /// How far, as a linear factor either way, a rectangle's exposure may be moved
 /// to the crop's (see [`MatchParams::exposure_range`]): one photographic stop.
-/// The exemplars are lit by DiffMat's point light, hot in the middle and over
-/// twice as dim in the corners, while a generated reference is exposed however
-/// its lighting came out, so some compensation is needed. But brightness is
+/// A generated reference is exposed however its lighting came out, and a
+/// part may lie in the shade or in a lamp's light, while the exemplars are
+/// all lit alike, so some compensation is needed. But brightness is
 /// much of what tells near-duplicates apart (white paper from kraft paper,
 /// road from worn asphalt), and two stops, which cover a white albedo against
 /// a mid grey one, measured worse on the synthetic Sweet Home 3D references
@@ -94,7 +94,8 @@ pub const DEFAULT_FEATURE_WINDOW: usize = 0;
 /// top-1 (47.1%). Wider windows do not help because the losses of the true
 /// material are higher at every scale and every window: what separates it
 /// from the winner is not placement but appearance: the colour of the room's
-/// lights on the object, and the exemplar light's hot spot on glossy ones.
+/// lights on the object, and (since fixed in `library.exemplars`) the hot
+/// spot of DiffMat's light on glossy ones.
 pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
 
 /// How far, as a linear factor either way, each colour channel of a
@@ -270,7 +271,9 @@ impl Exemplar {
     }
 
     /// The exemplar with the fall-off of the exemplar renderer's point light
-    /// divided out (see [`flatten_point_light`]).
+    /// divided out (see [`flatten_point_light`]); only for exemplars rendered
+    /// under DiffMat's light at the camera (`library.exemplars` with
+    /// `light_angle` 0), whose distant default lights have no fall-off.
     pub fn flattened(&self) -> Self {
         Self::new(
             self.material.clone(),

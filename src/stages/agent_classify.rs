@@ -177,8 +177,9 @@ impl StageKind for AgentClassify {
     type Params = AgentClassifyParams;
 
     const KIND: &'static str = "agent.classify";
-    /// Bump with every change of `prompts/material_agent.md` (a test pins its digest).
-    const VERSION: u32 = 3;
+    /// Bump with every change of `prompts/material_agent.md` (a test pins its
+    /// digest) or of the fallback's matching (4: sRGB decoding).
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Asks the material agent (a multimodal LLM, or the offline mock) which material categories each part is made of, most likely first (section 3.4): the part's aligned mask blended onto the reference beside the unmarked reference, the prompt of `prompts/material_agent.md`, a tolerant reply parser with one corrective retry, and the paper's fallback (a vote among the 10 lowest-loss library materials).";
     const SERVICE: Option<&'static str> = Some("agent");
 

@@ -43,21 +43,32 @@ use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKin
 /// (`uv_scale` in [1.5, 3] over parts of about half a UV unit to one and a half).
 pub const DEFAULT_TILES: u32 = 4;
 
-/// Radiance of the uniform environment added to the exemplar light
-/// ([`ExemplarLight::ambient`]), relative to a white diffuse plane's: at 0.25
-/// a white plane gets about a quarter as much from it as from the lights.
-/// Under lights alone a metal is black but where it mirrors them, while a
-/// room, or the references, show it in its own colour. With DiffMat's light
-/// on the synthetic Sweet Home 3D references (seeds 0-2, 87 parts) 0.15 to
-/// 0.35 measured best, top-3 85% against 78% without and 80% at 0.5.
-pub const DEFAULT_AMBIENT: f32 = 0.25;
+/// Radiance of the uniform environment added to the exemplar lights
+/// ([`ExemplarLight::ambient`]), relative to a white diffuse plane's: at 0.4
+/// a white plane gets about 0.4 times as much from it as from the lights,
+/// about the share of the synthetic references' ambient light in their
+/// rooms. Under lights alone a metal is black but where it mirrors them,
+/// while a room, or the references, show it in its own colour. On the
+/// synthetic Sweet Home 3D references (87 parts per three seeds, oracle
+/// agent, the default lights) top-1 / top-3 were 56.3% / 82.8% at 0.1,
+/// 57.5% / 87.4% at 0.25, 57.5% / 88.5% at 0.4 and 60.9% / 87.4% at 0.6 on
+/// seeds 0-2, and 60.9% / 81.6%, 63.2% / 82.8% and 60.9% / 82.8% at 0.25,
+/// 0.4 and 0.6 on seeds 3-5.
+pub const DEFAULT_AMBIENT: f32 = 0.4;
 
 /// Distant lights of the default exemplar, at equal steps around the camera
-/// axis (see [`exemplar_lights`]).
+/// axis (see [`exemplar_lights`]): four is the fewest that light rows and
+/// columns alike and cancel each other's slopes.
 pub const DEFAULT_LIGHTS: u32 = 4;
 
 /// Angle in degrees between each default exemplar light and the camera axis
-/// (see [`exemplar_lights`]).
+/// (see [`exemplar_lights`]). At 45 degrees the mirror points lie just past
+/// the plane's corners, and polished metals still show hot corners; at 60
+/// they lie well off it. On the synthetic Sweet Home 3D references (ambient
+/// 0.25, 87 parts per three seeds) 45 and 60 degrees gave top-1 / top-3
+/// 58.6% / 86.2% and 57.5% / 87.4% on seeds 0-2, and 58.6% / 79.3% and
+/// 60.9% / 81.6% on seeds 3-5, against 57.5% / 83.9% and 57.5% / 78.2%
+/// under DiffMat's light (with its 2.2 gamma).
 pub const DEFAULT_LIGHT_ANGLE: f32 = 60.0;
 
 /// The `library.exemplars` stage kind.

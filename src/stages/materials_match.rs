@@ -62,7 +62,7 @@ crate::stage_params! {
         pub white_balance: bool = true,
         /// Each rectangle's colour balance follows the crop's, every channel's gain relative to luminance bounded by this factor either way (1: off).
         pub cast_range: f64 = matching::DEFAULT_CAST_RANGE,
-        /// Divide the exemplar light's fall-off out of the exemplars, so that a rectangle's brightness does not depend on where it lies (off: on the synthetic Sweet Home 3D references it measured a few parts in a hundred worse).
+        /// Divide the fall-off of DiffMat's point light (`library.exemplars` at `light_angle` 0) out of the exemplars, so that a rectangle's brightness does not depend on where it lies (off: on the synthetic Sweet Home 3D references it measured a few parts in a hundred worse; the default distant lights have no fall-off).
         pub flatten_exemplars: bool = false,
         /// Pool the features over the part's pixels only, not over the black around it.
         pub masked_pooling: bool = true,
@@ -312,7 +312,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 5;
+    const VERSION: u32 = 6;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
