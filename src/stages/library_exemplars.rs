@@ -20,7 +20,11 @@
 //! sRGB-encoded the way a photograph, and the synthetic references, are (see
 //! [`render_lit`]): eq. 1 compares an exemplar with a photograph of an
 //! object, so the two should differ by material, not by the light's hot spot
-//! or by their tone curves.
+//! or by their tone curves. On the synthetic Sweet Home 3D references (87
+//! parts per three seeds, oracle agent, built-in features) this raised top-1 /
+//! top-3 from 57.5% / 83.9% to 57.5% / 88.5% on seeds 0-2, from 57.5% /
+//! 78.2% to 63.2% / 82.8% on seeds 3-5 (both used to choose the defaults),
+//! and from 65.5% / 88.5% to 67.8% / 88.5% on held-out seeds 6-8.
 //!
 //! Output `exemplars` is a folder with `<name>.png` per material and
 //! `index.json`: an array of `{ name, category, file, tiles, origin,
