@@ -11,7 +11,9 @@
 //! then starts from the unperturbed library material (or from another
 //! material of the same category) and from the room's default lights, at the
 //! hidden UV scale (or one [`RecoverOptions::start_uv_factor`] off it), and
-//! runs its stages (see [`fit`]).
+//! runs its stages (see [`fit`]); from another material, its prior toward
+//! the start's parameters is as wide as their ranges
+//! ([`OTHER_START_MATERIAL_SIGMA`]).
 //!
 //! Two figures per part, both masked PSNR in display values:
 //! - `fit_psnr`: fitted vs reference render, in the part's own view, with the
@@ -43,6 +45,14 @@ use crate::render::scene::{AreaLight, RoomOptions, Scene};
 use crate::render::scene_renderer::{DisplayImage, SceneRenderer};
 use crate::render::texture::Texture;
 use crate::util::{Rng, derive_seed};
+
+/// The standard deviation of a normalised parameter known only to lie in
+/// `[0, 1]` (uniform over it, `1 / sqrt(12)`): the spread of the material
+/// prior ([`crate::optim::prior`]) when the fit starts from another material
+/// of the category, whose parameters are no closer to the hidden one's than
+/// that (the prior's default spread assumes a start within a tenth of each
+/// range, which holds for the library material itself).
+pub const OTHER_START_MATERIAL_SIGMA: f32 = 0.288_675_13;
 
 /// Settings of a recovery check.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -619,13 +629,20 @@ pub fn recover(
         .iter()
         .map(|g| Texture::from_maps(&g.evaluate(size)))
         .collect();
+    // Another material's parameters say nothing of the hidden one's but
+    // their ranges, so the prior toward them is as wide as that.
+    let mut fit_options = options.fit.clone();
+    if options.start_from_other {
+        let sigma = &mut fit_options.prior.material_sigma;
+        *sigma = sigma.max(OTHER_START_MATERIAL_SIGMA);
+    }
     let fit_start = Instant::now();
     let result = fit(
         &fit_views,
         &fit_parts,
         &scene.radiances(),
         extractor,
-        &options.fit,
+        &fit_options,
         |it, t| {
             progress(it, t.total);
             true
@@ -1000,5 +1017,42 @@ mod tests {
                 ..
             })
         ));
+    }
+
+    #[test]
+    fn the_uv_scale_search_keeps_the_hidden_scale_against_denser_ones() {
+        // From the library's materials at the hidden scale, with denser
+        // scales to try: they filter the boards' joints and the worn paint
+        // toward their mean, which must not outscore the true pattern whose
+        // parameters are still a perturbation away. (A guard: the real
+        // table's legs, where the full score was fooled, are thinner than
+        // a cube's face; `optim::loss`'s tests check the score itself.)
+        let mut mesh = three_part_cube();
+        mesh.parts.truncate(2);
+        for t in &mut mesh.triangle_parts {
+            *t = (*t).min(1);
+        }
+        let library = Library::embedded().unwrap();
+        let options = RecoverOptions {
+            assignments: vec![
+                ("a".into(), "painted_wood".into()),
+                ("b".into(), "red_bricks".into()),
+            ],
+            resolution: 96,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 64,
+                material_iters: 2,
+                joint_iters: 0,
+                uv_scale_factors: vec![2.0, 4.0],
+                ..FitOptions::default()
+            },
+            ..RecoverOptions::default()
+        };
+        let report = recover(&mesh, &library, &Builtin::new(), &options, |_, _| {}).unwrap();
+        assert!(report.parts.iter().any(|p| p.view.is_some()));
+        for p in report.parts.iter().filter(|p| p.view.is_some()) {
+            assert_eq!(p.uv_scale, p.true_uv_scale, "{p:?}");
+        }
     }
 }

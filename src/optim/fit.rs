@@ -22,7 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use super::adam::{Adam, AdamConfig};
 use super::loss::{
-    LossTerms, LossWeights, ViewTarget, coarse_pixel_l1, combine, part_scores, view_loss,
+    LossTerms, LossWeights, Score, ViewTarget, coarse_pixel_l1, combine, part_scores, view_loss,
 };
 use super::placement::search_placements;
 use super::prior::{self, PriorOptions};
@@ -65,6 +65,8 @@ pub struct FitOptions {
     pub uv_scale_trials: usize,
     /// Stage-1 iterations of each trial fit.
     pub uv_scale_trial_iters: usize,
+    /// Adam step size of the normalised material parameters in trial fits.
+    pub uv_scale_trial_lr: f32,
     /// A scale replaces the initial one only when its score is lower by at
     /// least this fraction.
     pub uv_scale_margin: f32,
@@ -92,9 +94,13 @@ pub struct FitOptions {
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
 /// working resolution fits in well under a minute on two cores, and the loss
-/// has flattened by then. Ten-iteration trial fits of the initial scale and
-/// of two others add a quarter to that; a 5% margin keeps the matched
-/// scale against candidates that only tie it. Stage 0 and the coarse term
+/// has flattened by then. Trial fits of the initial scale and of two others
+/// take twenty iterations each at twice the step size, with the schedule's
+/// decay about 0.2 in all: twice the recovery check's perturbation of a
+/// tenth of each parameter's range, so that a trial can settle a start that
+/// far off (ten steps of 0.01 could not; the scale whose texture settled
+/// faster then won). They add half to the fit's iterations; a 5% margin
+/// keeps the matched scale against candidates that only tie it. Stage 0 and the coarse term
 /// are off (see [`fit`] for what they trade; 20 iterations and a blur of
 /// 1/32 of the view, 8 pixels at 256^2, are the settings measured). A step
 /// of 0.01 in normalised units is a percent of
@@ -121,7 +127,8 @@ impl Default for FitOptions {
             gram_size: super::loss::DEFAULT_GRAM_SIZE,
             uv_scale_factors: DEFAULT_UV_SCALE_FACTORS.to_vec(),
             uv_scale_trials: 2,
-            uv_scale_trial_iters: 10,
+            uv_scale_trial_iters: 20,
+            uv_scale_trial_lr: 0.02,
             uv_scale_margin: 0.05,
             light_warmup_iters: 0,
             coarse_sigma: 0.0,
@@ -237,6 +244,7 @@ pub enum FitError {
 
 /// The [`part_scores`] of every part rendered with `textures` at `scales`
 /// in its own view (infinite for parts no view shows).
+#[allow(clippy::too_many_arguments)]
 pub(super) fn score_parts(
     views: &[FitView],
     parts: &[FitPart],
@@ -245,6 +253,7 @@ pub(super) fn score_parts(
     radiance: &[[f32; 3]],
     extractor: &dyn FeatureExtractor,
     weights: &LossWeights,
+    score: Score,
 ) -> Result<Vec<f64>, FitError> {
     let mut scores = vec![f64::INFINITY; parts.len()];
     let materials: Vec<PartMaterial<'_>> = textures
@@ -257,7 +266,7 @@ pub(super) fn score_parts(
         let shaded = shade(&fv.view, &materials, radiance, Some(&active), false);
         let mut img = fv.target.reference.clone();
         shaded.write_display(&fv.view, &mut img.data);
-        for (part, score) in part_scores(&img, &fv.target, extractor, weights)? {
+        for (part, score) in part_scores(&img, &fv.target, extractor, weights, score)? {
             scores[part] = score;
         }
     }
@@ -301,7 +310,15 @@ fn lights_from_log(log_light: &[f32]) -> Vec<[f32; 3]> {
 /// ([`part_scores`] in the part's view) with those fitted graphs, and the
 /// best [`FitOptions::uv_scale_trials`] per part get a short fit of their
 /// own. A scale replaces the initial one only when its score after its fit
-/// beats the initial scale's by [`FitOptions::uv_scale_margin`]. Without
+/// beats the initial scale's by [`FitOptions::uv_scale_margin`].
+///
+/// Every score here is of the pattern alone ([`Score::Pattern`]): each
+/// part's mean colour is moved to the reference's before comparing. The
+/// mean is not the scale's to decide (the mip pyramid keeps a texture's
+/// mean at any scale, and the full fit settles it), but short trials settle
+/// it at different speeds at different scales: on the real table's painted
+/// legs, a dense board pattern four times too fine took the paint's colour
+/// faster than the true scale, and won by it. Without
 /// trials, the scores with the initial graphs decide. Parts no view shows
 /// keep theirs.
 pub fn search_uv_scales(
@@ -335,10 +352,12 @@ pub fn search_uv_scales(
             radiance,
             extractor,
             &options.weights,
+            Score::Pattern,
         )
     };
     let trial_options = FitOptions {
         material_iters: options.uv_scale_trial_iters,
+        material_lr: options.uv_scale_trial_lr,
         joint_iters: 0,
         uv_scale_factors: Vec::new(),
         light_warmup_iters: 0,

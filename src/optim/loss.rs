@@ -471,18 +471,46 @@ pub fn view_loss(
     Ok(out)
 }
 
+/// What [`part_scores`] compares of a part.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Score {
+    /// Everything the loss sees.
+    Full,
+    /// The pattern: the render with the part's mean colour (per channel)
+    /// first moved to the reference's, so that only how the colours vary
+    /// over the part counts.
+    Pattern,
+}
+
 /// Per mask of `target`, `(part, lambda_2 L_pixel + lambda_3 L_stat +
 /// lambda_4 L_gram)` of that part alone, without gradients: the score
-/// that compares alternatives for one part (e.g. its UV scale).
+/// that compares alternatives for one part (e.g. its UV scale), of what
+/// `score` says.
 pub fn part_scores(
     render: &DisplayImage,
     target: &ViewTarget,
     extractor: &dyn FeatureExtractor,
     w: &LossWeights,
+    score: Score,
 ) -> Result<Vec<(usize, f64)>, FeatureError> {
     let mut scratch = vec![0.0f32; render.data.len()];
+    let mut shifted = render.clone();
     let mut out = Vec::with_capacity(target.masks.len());
     for (mask, ref_grams) in target.masks.iter().zip(&target.grams) {
+        let render = match score {
+            Score::Full => render,
+            Score::Pattern => {
+                shifted.data.copy_from_slice(&render.data);
+                let (mr, _) = moments(render, mask);
+                let (mi, _) = moments(&target.reference, mask);
+                for (i, _) in mask.inside.iter().enumerate().filter(|(_, v)| **v) {
+                    for c in 0..3 {
+                        shifted.data[3 * i + c] += (mi[c] - mr[c]) as f32;
+                    }
+                }
+                &shifted
+            }
+        };
         let pixel = masked_l1(render, &target.reference, mask, &mut scratch);
         let stat = stat_l1(render, &target.reference, mask, &mut scratch);
         let mut gram_l1 = 0.0;
@@ -717,5 +745,45 @@ mod tests {
         let (terms, grads) = combine(&[v], 1, &LossWeights::default());
         assert!((terms.total - (0.3 + 0.1 * terms.gram)).abs() < 1e-6);
         assert_eq!(grads[0].len(), w * h * 3);
+    }
+
+    #[test]
+    fn the_pattern_score_ignores_a_parts_mean_colour_but_not_its_pattern() {
+        let (w, h) = (24, 24);
+        // A reference of vertical stripes two pixels wide; two parts.
+        let stripes = |lo: f32, hi: f32| DisplayImage {
+            width: w,
+            height: h,
+            data: (0..w * h)
+                .flat_map(|i| [if (i % w) / 2 % 2 == 0 { lo } else { hi }; 3])
+                .collect(),
+        };
+        let reference = stripes(0.2, 0.6);
+        let extractor = Builtin::new();
+        let masks = vec![blob(w, h, 0, 7.0, 7.0, 6.0), blob(w, h, 1, 16.0, 16.0, 6.0)];
+        let target = ViewTarget::new(reference.clone(), masks, &extractor, 16).unwrap();
+        let weights = LossWeights::default();
+        let score = |render: &DisplayImage, score: Score| {
+            part_scores(render, &target, &extractor, &weights, score).unwrap()
+        };
+        // The same stripes 0.15 brighter: the full score sees the colour,
+        // the pattern score sees nothing at all.
+        let brighter = stripes(0.35, 0.75);
+        for ((_, full), (_, pattern)) in score(&brighter, Score::Full)
+            .into_iter()
+            .zip(score(&brighter, Score::Pattern))
+        {
+            assert!(full > 0.3, "{full}");
+            assert!(pattern < 1e-6, "{pattern}");
+        }
+        // Both parts flat at their mean colour (a pattern too fine to
+        // resolve, filtered to its mean) lose to the brighter stripes under
+        // the pattern score, and beat them under the full one: the
+        // blur-free choice.
+        let flat = DisplayImage::filled(w, h, [0.4; 3]);
+        for (k, (_, f)) in score(&flat, Score::Pattern).into_iter().enumerate() {
+            assert!(f > 0.15, "{k}: {f}");
+            assert!(score(&flat, Score::Full)[k].1 < score(&brighter, Score::Full)[k].1);
+        }
     }
 }

@@ -12,7 +12,7 @@
 //! value found, so Adam's normalised steps do not walk it off again).
 
 use super::fit::{FitError, FitPart, FitView, score_parts};
-use super::loss::LossWeights;
+use super::loss::{LossWeights, Score};
 use crate::features::FeatureExtractor;
 use crate::material::graph::Graph;
 use crate::render::texture::Texture;
@@ -73,7 +73,14 @@ pub fn search_placements(
     let evaluate = |g: &Graph| Texture::from_maps(&g.evaluate(map_size));
     let mut textures: Vec<Texture> = graphs.iter().map(evaluate).collect();
     let mut best = score_parts(
-        views, parts, &textures, scales, radiance, extractor, &weights,
+        views,
+        parts,
+        &textures,
+        scales,
+        radiance,
+        extractor,
+        &weights,
+        Score::Full,
     )?;
     let graph_error = |p: usize, e: crate::material::graph::GraphError| FitError::Graph {
         part: p,
@@ -98,8 +105,16 @@ pub fn search_placements(
                     g.set_params(&params).map_err(|e| graph_error(p, e))?;
                     trial[p] = evaluate(&g);
                 }
-                let scores =
-                    score_parts(views, parts, &trial, scales, radiance, extractor, &weights)?;
+                let scores = score_parts(
+                    views,
+                    parts,
+                    &trial,
+                    scales,
+                    radiance,
+                    extractor,
+                    &weights,
+                    Score::Full,
+                )?;
                 for &(p, _) in &moving {
                     if scores[p] < best[p] {
                         best[p] = scores[p];

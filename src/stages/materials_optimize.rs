@@ -131,6 +131,8 @@ crate::stage_params! {
         pub uv_scale_trials: usize = FitOptions::default().uv_scale_trials,
         /// Stage-1 iterations of each trial fit.
         pub uv_scale_trial_iters: usize = FitOptions::default().uv_scale_trial_iters,
+        /// Adam step size of the normalised material parameters in trial fits.
+        pub uv_scale_trial_lr: f32 = FitOptions::default().uv_scale_trial_lr,
         /// A scale replaces the initial one only when its score is lower by this fraction.
         pub uv_scale_margin: f32 = FitOptions::default().uv_scale_margin,
         /// The adaptive room: `{wall_gap, wall_height, albedo, light_size, light_height, top_irradiance, wall_irradiance}`.
@@ -155,6 +157,7 @@ impl MaterialsOptimizeParams {
             uv_scale_factors: self.uv_scale_factors.clone(),
             uv_scale_trials: self.uv_scale_trials,
             uv_scale_trial_iters: self.uv_scale_trial_iters,
+            uv_scale_trial_lr: self.uv_scale_trial_lr,
             uv_scale_margin: self.uv_scale_margin,
             light_warmup_iters: self.light_warmup_iters,
             coarse_sigma: self.coarse_sigma,
@@ -275,8 +278,9 @@ impl StageKind for MaterialsOptimize {
     type Params = MaterialsOptimizeParams;
 
     const KIND: &'static str = "materials.optimize";
-    // 3: weak priors, lights in stage 1, the placement search.
-    const VERSION: u32 = 3;
+    // 3: weak priors, lights in stage 1, the placement search; 4: UV-scale
+    // trials longer, at larger steps, scored on the pattern alone.
+    const VERSION: u32 = 4;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); weak Gaussian priors toward the matched materials and the room's lights (a MAP fit, so that a colour cast the images cannot place is split by what is expected); Adam, stage 1 materials and (at small steps) lights, stage 2 both, the patterns' offsets and phases chosen by trial at the start of stage 2; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
@@ -338,8 +342,11 @@ impl StageKind for MaterialsOptimize {
         {
             return Err("param `weights`: every lambda must be finite and >= 0".into());
         }
-        if !(params.material_lr >= 0.0 && params.light_lr >= 0.0) {
-            return Err("params `material_lr` and `light_lr` must be >= 0".into());
+        if !(params.material_lr >= 0.0 && params.light_lr >= 0.0 && params.uv_scale_trial_lr >= 0.0)
+        {
+            return Err(
+                "params `material_lr`, `light_lr` and `uv_scale_trial_lr` must be >= 0".into(),
+            );
         }
         if !(params.uv_scale >= 0.0 && params.uv_scale.is_finite()) {
             return Err("param `uv_scale` must be >= 0 (0: from the matches)".into());
