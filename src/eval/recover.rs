@@ -11,9 +11,7 @@
 //! then starts from the unperturbed library material (or from another
 //! material of the same category) and from the room's default lights, at the
 //! hidden UV scale (or one [`RecoverOptions::start_uv_factor`] off it), and
-//! runs its stages (see [`fit`]); from another material, its prior toward
-//! the start's parameters is as wide as their ranges
-//! ([`OTHER_START_MATERIAL_SIGMA`]).
+//! runs its stages (see [`fit`]).
 //!
 //! Two figures per part, both masked PSNR in display values:
 //! - `fit_psnr`: fitted vs reference render, in the part's own view, with the
@@ -45,14 +43,6 @@ use crate::render::scene::{AreaLight, RoomOptions, Scene};
 use crate::render::scene_renderer::{DisplayImage, SceneRenderer};
 use crate::render::texture::Texture;
 use crate::util::{Rng, derive_seed};
-
-/// The standard deviation of a normalised parameter known only to lie in
-/// `[0, 1]` (uniform over it, `1 / sqrt(12)`): the spread of the material
-/// prior ([`crate::optim::prior`]) when the fit starts from another material
-/// of the category, whose parameters are no closer to the hidden one's than
-/// that (the prior's default spread assumes a start within a tenth of each
-/// range, which holds for the library material itself).
-pub const OTHER_START_MATERIAL_SIGMA: f32 = 0.288_675_13;
 
 /// Settings of a recovery check.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -629,20 +619,13 @@ pub fn recover(
         .iter()
         .map(|g| Texture::from_maps(&g.evaluate(size)))
         .collect();
-    // Another material's parameters say nothing of the hidden one's but
-    // their ranges, so the prior toward them is as wide as that.
-    let mut fit_options = options.fit.clone();
-    if options.start_from_other {
-        let sigma = &mut fit_options.prior.material_sigma;
-        *sigma = sigma.max(OTHER_START_MATERIAL_SIGMA);
-    }
     let fit_start = Instant::now();
     let result = fit(
         &fit_views,
         &fit_parts,
         &scene.radiances(),
         extractor,
-        &fit_options,
+        &options.fit,
         |it, t| {
             progress(it, t.total);
             true
