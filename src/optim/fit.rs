@@ -255,33 +255,7 @@ pub(super) fn score_parts(
     weights: &LossWeights,
     score: Score,
 ) -> Result<Vec<f64>, FitError> {
-    let scores = score_parts_as(
-        views,
-        parts,
-        textures,
-        scales,
-        radiance,
-        extractor,
-        weights,
-        &[score],
-    )?;
-    Ok(scores.into_iter().map(|s| s[0]).collect())
-}
-
-/// [`score_parts`] of each of `kinds` from one render: per part, one score
-/// per kind.
-#[allow(clippy::too_many_arguments)]
-fn score_parts_as(
-    views: &[FitView],
-    parts: &[FitPart],
-    textures: &[Texture],
-    scales: &[f32],
-    radiance: &[[f32; 3]],
-    extractor: &dyn FeatureExtractor,
-    weights: &LossWeights,
-    kinds: &[Score],
-) -> Result<Vec<Vec<f64>>, FitError> {
-    let mut scores = vec![vec![f64::INFINITY; kinds.len()]; parts.len()];
+    let mut scores = vec![f64::INFINITY; parts.len()];
     let materials: Vec<PartMaterial<'_>> = textures
         .iter()
         .zip(scales)
@@ -292,10 +266,8 @@ fn score_parts_as(
         let shaded = shade(&fv.view, &materials, radiance, Some(&active), false);
         let mut img = fv.target.reference.clone();
         shaded.write_display(&fv.view, &mut img.data);
-        for (k, &kind) in kinds.iter().enumerate() {
-            for (part, score) in part_scores(&img, &fv.target, extractor, weights, kind)? {
-                scores[part][k] = score;
-            }
+        for (part, score) in part_scores(&img, &fv.target, extractor, weights, score)? {
+            scores[part] = score;
         }
     }
     Ok(scores)
@@ -340,18 +312,13 @@ fn lights_from_log(log_light: &[f32]) -> Vec<[f32; 3]> {
 /// own. A scale replaces the initial one only when its score after its fit
 /// beats the initial scale's by [`FitOptions::uv_scale_margin`].
 ///
-/// Candidates are ranked by their pattern score ([`Score::Pattern`]: each
-/// part's mean colour moved to the reference's before comparing), and one
-/// replaces the initial scale only when it beats it by the margin both on
-/// the pattern and on the full score. The mean is mostly not the scale's to
-/// decide (the mip pyramid keeps a texture's mean at any scale, and the full
-/// fit settles it), but short trials settle it at different speeds at
-/// different scales: on the real table's painted legs, a dense board
-/// pattern four times too fine took the paint's colour faster than the true
-/// scale, and won the full score by it. The pattern alone is not enough
-/// either: a trial whose wear pattern went wrong can match the reference's
-/// variations with the wrong colours (a painted desk at a quarter of its
-/// scale did, and its fit ended at 17 dB). So a change of scale needs both. Without
+/// Every score here is of the pattern alone ([`Score::Pattern`]): each
+/// part's mean colour is moved to the reference's before comparing. The
+/// mean is not the scale's to decide (the mip pyramid keeps a texture's
+/// mean at any scale, and the full fit settles it), but short trials settle
+/// it at different speeds at different scales: on the real table's painted
+/// legs, a dense board pattern four times too fine took the paint's colour
+/// faster than the true scale, and won by it. Without
 /// trials, the scores with the initial graphs decide. Parts no view shows
 /// keep theirs.
 pub fn search_uv_scales(
@@ -376,9 +343,8 @@ pub fn search_uv_scales(
             .map(|g| Texture::from_maps(&g.evaluate(options.map_size)))
             .collect()
     };
-    // Per part, its pattern score and its full one.
-    let score = |scales: &[f32], textures: &[Texture]| -> Result<Vec<[f64; 2]>, FitError> {
-        let scores = score_parts_as(
+    let score = |scales: &[f32], textures: &[Texture]| {
+        score_parts(
             views,
             parts,
             textures,
@@ -386,9 +352,8 @@ pub fn search_uv_scales(
             radiance,
             extractor,
             &options.weights,
-            &[Score::Pattern, Score::Full],
-        )?;
-        Ok(scores.into_iter().map(|s| [s[0], s[1]]).collect())
+            Score::Pattern,
+        )
     };
     let trial_options = FitOptions {
         material_iters: options.uv_scale_trial_iters,
@@ -404,7 +369,7 @@ pub fn search_uv_scales(
     // A short fit of every part at its scale in `scales` at once (the parts'
     // materials-only losses are independent of each other): the fitted
     // textures and their scores.
-    let trial = |scales: &[f32]| -> Result<(Vec<Texture>, Vec<[f64; 2]>), FitError> {
+    let trial = |scales: &[f32]| -> Result<(Vec<Texture>, Vec<f64>), FitError> {
         let trial_parts: Vec<FitPart> = parts
             .iter()
             .zip(scales)
@@ -432,8 +397,8 @@ pub fn search_uv_scales(
         let scores = score(&initial, &textures)?;
         (textures, scores)
     };
-    // Per part, (scale, scores), the initial scale first.
-    let mut scored: Vec<Vec<(f32, [f64; 2])>> = initial
+    // Per part, (scale, score), the initial scale first.
+    let mut scored: Vec<Vec<(f32, f64)>> = initial
         .iter()
         .zip(&base_scores)
         .map(|(&s, &v)| vec![(s, v)])
@@ -445,12 +410,12 @@ pub fn search_uv_scales(
         }
     }
     let margin = f64::from(options.uv_scale_margin.clamp(0.0, 1.0));
-    let pick = |scored: &[(f32, [f64; 2])]| {
+    let pick = |scored: &[(f32, f64)]| {
         let (s0, v0) = scored[0];
         scored[1..]
             .iter()
-            .filter(|c| (0..2).all(|k| c.1[k] < v0[k] * (1.0 - margin)))
-            .min_by(|a, b| a.1[0].total_cmp(&b.1[0]))
+            .filter(|c| c.1 < v0 * (1.0 - margin))
+            .min_by(|a, b| a.1.total_cmp(&b.1))
             .map_or(s0, |c| c.0)
     };
     if !trials_on {
@@ -460,7 +425,7 @@ pub fn search_uv_scales(
         .iter()
         .map(|c| {
             let mut others = c[1..].to_vec();
-            others.sort_by(|a, b| a.1[0].total_cmp(&b.1[0]));
+            others.sort_by(|a, b| a.1.total_cmp(&b.1));
             others
                 .iter()
                 .take(options.uv_scale_trials)
@@ -468,7 +433,7 @@ pub fn search_uv_scales(
                 .collect()
         })
         .collect();
-    let mut decided: Vec<Vec<(f32, [f64; 2])>> = scored.iter().map(|c| vec![c[0]]).collect();
+    let mut decided: Vec<Vec<(f32, f64)>> = scored.iter().map(|c| vec![c[0]]).collect();
     for r in 0..options.uv_scale_trials {
         let scales: Vec<f32> = shortlists
             .iter()
