@@ -1001,4 +1001,41 @@ mod tests {
             })
         ));
     }
+
+    #[test]
+    fn the_uv_scale_search_keeps_the_hidden_scale_against_denser_ones() {
+        // From the library's materials at the hidden scale, with denser
+        // scales to try: they filter the boards' joints and the worn paint
+        // toward their mean, which must not outscore the true pattern whose
+        // parameters are still a perturbation away. (A guard: the real
+        // table's legs, where the full score was fooled, are thinner than
+        // a cube's face; `optim::loss`'s tests check the score itself.)
+        let mut mesh = three_part_cube();
+        mesh.parts.truncate(2);
+        for t in &mut mesh.triangle_parts {
+            *t = (*t).min(1);
+        }
+        let library = Library::embedded().unwrap();
+        let options = RecoverOptions {
+            assignments: vec![
+                ("a".into(), "painted_wood".into()),
+                ("b".into(), "red_bricks".into()),
+            ],
+            resolution: 96,
+            held_out_views: 1,
+            fit: FitOptions {
+                map_size: 64,
+                material_iters: 2,
+                joint_iters: 0,
+                uv_scale_factors: vec![2.0, 4.0],
+                ..FitOptions::default()
+            },
+            ..RecoverOptions::default()
+        };
+        let report = recover(&mesh, &library, &Builtin::new(), &options, |_, _| {}).unwrap();
+        assert!(report.parts.iter().any(|p| p.view.is_some()));
+        for p in report.parts.iter().filter(|p| p.view.is_some()) {
+            assert_eq!(p.uv_scale, p.true_uv_scale, "{p:?}");
+        }
+    }
 }
