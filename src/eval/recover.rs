@@ -839,6 +839,16 @@ mod tests {
         assert!(pick_held_out(&pool, &fitted, 50, 0).contains(&3));
     }
 
+    /// [`three_part_cube`] with its third part merged into the second.
+    fn two_part_cube() -> Mesh {
+        let mut mesh = three_part_cube();
+        mesh.parts.truncate(2);
+        for t in &mut mesh.triangle_parts {
+            *t = (*t).min(1);
+        }
+        mesh
+    }
+
     /// The three-part cube with painted wood, white ABS and `third`, the
     /// hidden materials the start's, at 64^2 with 32^2 maps and no UV-scale
     /// search; `fit` gives the rest of the fit.
@@ -960,11 +970,7 @@ mod tests {
 
     #[test]
     fn the_uv_scale_search_finds_the_hidden_scale_from_half_of_it() {
-        let mut mesh = three_part_cube();
-        mesh.parts.truncate(2);
-        for t in &mut mesh.triangle_parts {
-            *t = (*t).min(1);
-        }
+        let mesh = two_part_cube();
         let library = Library::embedded().unwrap();
         let options = RecoverOptions {
             assignments: vec![
@@ -1010,11 +1016,7 @@ mod tests {
         // parameters are still a perturbation away. (A guard: the real
         // table's legs, where the full score was fooled, are thinner than
         // a cube's face; `optim::loss`'s tests check the score itself.)
-        let mut mesh = three_part_cube();
-        mesh.parts.truncate(2);
-        for t in &mut mesh.triangle_parts {
-            *t = (*t).min(1);
-        }
+        let mesh = two_part_cube();
         let library = Library::embedded().unwrap();
         let options = RecoverOptions {
             assignments: vec![

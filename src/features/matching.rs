@@ -40,6 +40,7 @@
 
 use super::net::normalised_blur;
 use super::{FeatureError, FeatureExtractor};
+use crate::geometry::render::{srgb_decode, srgb_encode};
 use crate::imaging::{Mask, Planar, Rect, bounding_box};
 use crate::render::exemplar::ExemplarLight;
 use crate::util::{Rng, derive_seed};
@@ -327,7 +328,7 @@ pub fn flatten_point_light(image: &Planar) -> Planar {
         / (w * h).max(1) as f64;
     Planar::from_fn(image.channels, w, h, |c, x, y| {
         let gain = (mean / falloff(x, y)) as f32;
-        to_display(to_linear(image.data[(c * h + y) * w + x]) * gain)
+        srgb_encode(srgb_decode(image.data[(c * h + y) * w + x]) * gain)
     })
 }
 
@@ -456,7 +457,7 @@ pub fn prepare_query(
         for (plane, g) in full.data.chunks_mut(full.width * full.height).zip(gains) {
             plane
                 .iter_mut()
-                .for_each(|v| *v = to_display(to_linear(*v) * g));
+                .for_each(|v| *v = srgb_encode(srgb_decode(*v) * g));
         }
     }
     let crop = full.crop(bbox).map_err(|_| MatchError::EmptyMask)?;
@@ -529,29 +530,6 @@ fn local_colour(image: &Planar, mask: &Planar) -> Planar {
     normalised_blur(image, mask, COLOUR_RADIUS)
 }
 
-/// A display value in `[0, 1]` to linear light, by the sRGB curve: the
-/// encoding of photographs, of the synthetic references and of
-/// `library.exemplars`' renders.
-fn to_linear(v: f32) -> f32 {
-    let v = v.clamp(0.0, 1.0);
-    if v <= 0.040_45 {
-        v / 12.92
-    } else {
-        ((v + 0.055) / 1.055).powf(2.4)
-    }
-}
-
-/// Linear light to an sRGB display value, clipped at white: the inverse of
-/// [`to_linear`].
-fn to_display(l: f32) -> f32 {
-    let l = l.clamp(0.0, 1.0);
-    if l <= 0.003_130_8 {
-        12.92 * l
-    } else {
-        1.055 * l.powf(1.0 / 2.4) - 0.055
-    }
-}
-
 /// Mean linear colour of an RGB image under a weight mask.
 fn masked_linear_mean(image: &Planar, mask: &Planar) -> [f64; 3] {
     let n = image.width * image.height;
@@ -561,7 +539,7 @@ fn masked_linear_mean(image: &Planar, mask: &Planar) -> [f64; 3] {
             continue;
         }
         for (c, s) in sum.iter_mut().enumerate() {
-            *s += f64::from(m * to_linear(image.data[c * n + i]));
+            *s += f64::from(m * srgb_decode(image.data[c * n + i]));
         }
         weight += f64::from(m);
     }
@@ -599,7 +577,7 @@ fn balance_like(rect: &mut Planar, mask: &Planar, target: [f64; 3], range: f64) 
         let g = (raw[c] * keep) as f32;
         plane
             .iter_mut()
-            .for_each(|v| *v = to_display(to_linear(*v) * g));
+            .for_each(|v| *v = srgb_encode(srgb_decode(*v) * g));
     }
 }
 
@@ -611,9 +589,9 @@ fn masked_luminance(image: &Planar, mask: &Planar) -> f64 {
         if m <= 0.0 {
             continue;
         }
-        let l = 0.2126 * to_linear(image.data[i])
-            + 0.7152 * to_linear(image.data[n + i])
-            + 0.0722 * to_linear(image.data[2 * n + i]);
+        let l = 0.2126 * srgb_decode(image.data[i])
+            + 0.7152 * srgb_decode(image.data[n + i])
+            + 0.0722 * srgb_decode(image.data[2 * n + i]);
         sum += f64::from(m * l);
         weight += f64::from(m);
     }
@@ -634,7 +612,7 @@ fn backdrop_gains(image: &Planar) -> [f32; 3] {
     let median = |c: usize| {
         let mut v: Vec<f32> = border
             .iter()
-            .map(|&i| to_linear(image.data[c * w * h + i]))
+            .map(|&i| srgb_decode(image.data[c * w * h + i]))
             .collect();
         let mid = v.len() / 2;
         *v.select_nth_unstable_by(mid, f32::total_cmp).1
@@ -657,7 +635,7 @@ fn expose_like(rect: &mut Planar, mask: &Planar, target: f64, range: f64) {
     let gain = (target / current).clamp(1.0 / range, range) as f32;
     rect.data
         .iter_mut()
-        .for_each(|v| *v = to_display(to_linear(*v) * gain));
+        .for_each(|v| *v = srgb_encode(srgb_decode(*v) * gain));
 }
 
 /// Eq. 1's distance restricted to the part: per layer, the squared
@@ -1116,19 +1094,6 @@ mod tests {
     }
 
     #[test]
-    fn display_values_follow_the_srgb_curve() {
-        // The 8-bit sRGB levels of the geometry renderer, which encodes the references.
-        for level in [0u8, 5, 10, 11, 60, 128, 200, 255] {
-            let v = f32::from(level) / 255.0;
-            let want = crate::geometry::render::srgb_to_linear(level);
-            assert!((to_linear(v) - want).abs() < 1e-6, "{level}");
-            assert!((to_display(to_linear(v)) - v).abs() < 1e-5, "{level}");
-        }
-        // Clipped at white and at black.
-        assert!((to_display(1.5) - 1.0).abs() < 1e-6 && to_display(-0.1) == 0.0);
-    }
-
-    #[test]
     fn work_size_bounds_crops_and_keeps_aspect() {
         let r = |w, h| Rect {
             x: 0,
@@ -1159,7 +1124,7 @@ mod tests {
             }
             p
         };
-        let lum = |v: f32| f64::from(to_linear(v));
+        let lum = |v: f32| f64::from(srgb_decode(v));
         assert!((masked_luminance(&grey(0.5), &mask) - lum(0.5)).abs() < 1e-6);
         // Half the luminance is within two stops: matched exactly.
         let mut rect = grey(0.5);
@@ -1189,7 +1154,7 @@ mod tests {
             }
         }
         let g = backdrop_gains(&img);
-        let balanced: Vec<f32> = (0..3).map(|c| to_linear(backdrop[c]) * g[c]).collect();
+        let balanced: Vec<f32> = (0..3).map(|c| srgb_decode(backdrop[c]) * g[c]).collect();
         assert!((balanced[0] - balanced[1]).abs() < 1e-4, "{balanced:?}");
         assert!((balanced[1] - balanced[2]).abs() < 1e-4, "{balanced:?}");
         assert!(g[0] < 1.0 && g[1] > 1.0);
@@ -1229,14 +1194,19 @@ mod tests {
         let render = render_exemplar(&maps, &ExemplarLight::default());
         let image = Planar::from_fn(3, n, n, |c, x, y| render.data[3 * (y * n + x) + c]);
         let ratio = |p: &Planar| {
-            let lin = |x: usize, y: usize| f64::from(to_linear(p.data[y * n + x]));
+            let lin = |x: usize, y: usize| f64::from(srgb_decode(p.data[y * n + x]));
             lin(0, 0) / lin(n / 2, n / 2)
         };
         assert!(ratio(&image) < 0.5, "{}", ratio(&image));
         let flat = flatten_point_light(&image);
         assert!((ratio(&flat) - 1.0).abs() < 0.06, "{}", ratio(&flat));
         // The mean linear value stays.
-        let mean = |p: &Planar| p.data.iter().map(|&v| f64::from(to_linear(v))).sum::<f64>();
+        let mean = |p: &Planar| {
+            p.data
+                .iter()
+                .map(|&v| f64::from(srgb_decode(v)))
+                .sum::<f64>()
+        };
         assert!((mean(&flat) / mean(&image) - 1.0).abs() < 0.03);
     }
 
@@ -1415,10 +1385,10 @@ mod tests {
             "fabric",
             stripes(8.0, 0.0, [0.95, 0.9, 0.85]),
         );
-        let dim_colour = [0.95f32, 0.9, 0.85].map(|c| to_display(to_linear(c) / 2.0));
+        let dim_colour = [0.95f32, 0.9, 0.85].map(|c| srgb_encode(srgb_decode(c) / 2.0));
         let dim = Exemplar::new("dim_checker", "fabric", checker(32, dim_colour));
         let dark =
-            stripes(8.0, 0.0, [0.95, 0.9, 0.85]).map_data(|v| to_display(to_linear(v) / 2.0));
+            stripes(8.0, 0.0, [0.95, 0.9, 0.85]).map_data(|v| srgb_encode(srgb_decode(v) / 2.0));
         let (img, mask) = reference(&dark, 256.0);
         let builtin = Builtin::new();
         let lib = [bright, dim];

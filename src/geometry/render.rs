@@ -380,26 +380,42 @@ pub fn orthonormal_basis(n: Vec3) -> (Vec3, Vec3) {
     )
 }
 
-/// Linear [0, 1] to an 8-bit sRGB level.
-pub fn linear_to_srgb(l: f32) -> u8 {
+/// Linear light to an sRGB display value in [0, 1], clipped at black and
+/// white: the encoding of photographs and of every image this crate writes.
+pub fn srgb_encode(l: f32) -> f32 {
     let l = l.clamp(0.0, 1.0);
-    let s = if l <= 0.003_130_8 {
+    if l <= 0.003_130_8 {
         12.92 * l
     } else {
         1.055 * l.powf(1.0 / 2.4) - 0.055
-    };
-    (s * 255.0).round() as u8
+    }
 }
 
-/// An 8-bit sRGB level to linear [0, 1]; the inverse of [`linear_to_srgb`]
-/// up to rounding.
-pub fn srgb_to_linear(level: u8) -> f32 {
-    let s = f32::from(level) / 255.0;
+/// An sRGB display value (clamped to [0, 1]) to linear light: the inverse
+/// of [`srgb_encode`].
+pub fn srgb_decode(s: f32) -> f32 {
+    let s = s.clamp(0.0, 1.0);
     if s <= 0.040_45 {
         s / 12.92
     } else {
         ((s + 0.055) / 1.055).powf(2.4)
     }
+}
+
+/// Rec. 709 luminance of a linear RGB colour.
+pub fn luma(c: [f32; 3]) -> f32 {
+    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
+}
+
+/// Linear [0, 1] to an 8-bit sRGB level.
+pub fn linear_to_srgb(l: f32) -> u8 {
+    (srgb_encode(l) * 255.0).round() as u8
+}
+
+/// An 8-bit sRGB level to linear [0, 1]; the inverse of [`linear_to_srgb`]
+/// up to rounding.
+pub fn srgb_to_linear(level: u8) -> f32 {
+    srgb_decode(f32::from(level) / 255.0)
 }
 
 /// Encodes an image as PNG bytes.
@@ -426,6 +442,22 @@ where
 mod tests {
     use super::*;
     use crate::geometry::mesh::test_meshes::cube;
+
+    #[test]
+    fn the_srgb_curve_has_its_published_values_and_inverts() {
+        // Mid-grey display 0.5 is 21.4% linear light; below the knee the
+        // curve is linear with slope 12.92.
+        assert!((srgb_decode(0.5) - 0.214_041).abs() < 1e-5);
+        assert!((srgb_decode(10.0 / 255.0) - 10.0 / 255.0 / 12.92).abs() < 1e-7);
+        for level in [0u8, 5, 10, 11, 60, 128, 200, 255] {
+            let v = f32::from(level) / 255.0;
+            assert!((srgb_encode(srgb_decode(v)) - v).abs() < 1e-5, "{level}");
+            assert_eq!(linear_to_srgb(srgb_to_linear(level)), level);
+        }
+        // Clipped at white and at black.
+        assert!((srgb_encode(1.5) - 1.0).abs() < 1e-6 && srgb_encode(-0.1) == 0.0);
+        assert_eq!(srgb_decode(1.2), 1.0);
+    }
 
     #[test]
     fn mask_pixels_plus_background_fill_the_image() {

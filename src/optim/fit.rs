@@ -100,10 +100,10 @@ pub struct FitOptions {
 /// tenth of each parameter's range, so that a trial can settle a start that
 /// far off (ten steps of 0.01 could not; the scale whose texture settled
 /// faster then won). They add half to the fit's iterations; a 5% margin
-/// keeps the matched scale against candidates that only tie it. Stage 0 and the coarse term
-/// are off (see [`fit`] for what they trade; 20 iterations and a blur of
-/// 1/32 of the view, 8 pixels at 256^2, are the settings measured). A step
-/// of 0.01 in normalised units is a percent of
+/// keeps the matched scale against candidates that only tie it. Stage 0
+/// and the coarse term are off (see [`fit`] for what they trade; 20
+/// iterations and a blur of 1/32 of the view, 8 pixels at 256^2, are the
+/// settings measured). A step of 0.01 in normalised units is a percent of
 /// each parameter's range. Lights move from the first iteration, at 0.015
 /// in log units (1.5% of intensity a step, up to about a factor of 3 over
 /// the fit), under their prior (see [`fit`]): fast enough to take a cast of
@@ -289,6 +289,15 @@ fn load_params(
             })?;
     }
     Ok(())
+}
+
+/// The logarithms of RGB light intensities (floored at `1e-8`): the
+/// inverse of [`lights_from_log`].
+fn log_from_lights(radiance: &[[f32; 3]]) -> Vec<f32> {
+    radiance
+        .iter()
+        .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
+        .collect()
 }
 
 /// RGB light intensities from their logarithms (what Adam moves).
@@ -528,10 +537,7 @@ fn fit_dyn(
         });
     }
     // The lights' prior is centred on the room's, before any stage 0.
-    let room_log: Vec<f32> = initial_radiance
-        .iter()
-        .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
-        .collect();
+    let room_log = log_from_lights(initial_radiance);
     let warmed;
     let initial_radiance =
         if options.light_warmup_iters > 0 && options.material_iters + options.joint_iters > 0 {
@@ -576,10 +582,7 @@ fn fit_dyn(
         .collect();
     let total_params = flat.len();
     let mut start_params = flat.clone();
-    let mut log_light: Vec<f32> = initial_radiance
-        .iter()
-        .flat_map(|r| r.map(|v| v.max(1e-8).ln()))
-        .collect();
+    let mut log_light = log_from_lights(initial_radiance);
     let mut adam_m = Adam::new(total_params, options.adam);
     let mut adam_l = Adam::new(log_light.len(), options.adam);
     let active: Vec<Vec<bool>> = (0..views.len())

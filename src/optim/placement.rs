@@ -72,16 +72,19 @@ pub fn search_placements(
     };
     let evaluate = |g: &Graph| Texture::from_maps(&g.evaluate(map_size));
     let mut textures: Vec<Texture> = graphs.iter().map(evaluate).collect();
-    let mut best = score_parts(
-        views,
-        parts,
-        &textures,
-        scales,
-        radiance,
-        extractor,
-        &weights,
-        Score::Full,
-    )?;
+    let score = |textures: &[Texture]| {
+        score_parts(
+            views,
+            parts,
+            textures,
+            scales,
+            radiance,
+            extractor,
+            &weights,
+            Score::Full,
+        )
+    };
+    let mut best = score(&textures)?;
     let graph_error = |p: usize, e: crate::material::graph::GraphError| FitError::Graph {
         part: p,
         reason: e.to_string(),
@@ -105,16 +108,7 @@ pub fn search_placements(
                     g.set_params(&params).map_err(|e| graph_error(p, e))?;
                     trial[p] = evaluate(&g);
                 }
-                let scores = score_parts(
-                    views,
-                    parts,
-                    &trial,
-                    scales,
-                    radiance,
-                    extractor,
-                    &weights,
-                    Score::Full,
-                )?;
+                let scores = score(&trial)?;
                 for &(p, _) in &moving {
                     if scores[p] < best[p] {
                         best[p] = scores[p];

@@ -282,16 +282,10 @@ fn pixel_inputs(maps: &Maps, t: usize) -> ([f32; 3], [f32; 3], f32, f32) {
 
 /// Renders `maps` as DiffMat's flat exemplar: display-encoded RGB in `[0, 1]`.
 pub fn render_exemplar(maps: &Maps, light: &ExemplarLight) -> Image {
-    let n = maps.size;
-    Image::from_rows(n, 3, |j, row| {
-        for i in 0..n {
-            let (bc, nrm, r, m) = pixel_inputs(maps, j * n + i);
-            let rad = shade(light, plane_point(light, i, j, n), bc, nrm, r, m);
-            for c in 0..3 {
-                row[i * 3 + c] = display(rad[c]).0;
-            }
-        }
-    })
+    use rayon::prelude::*;
+    let mut img = exemplar_radiance(maps, light);
+    img.data.par_iter_mut().for_each(|v| *v = display(*v).0);
+    img
 }
 
 /// The linear radiance that [`render_exemplar`] displays, before its shoulder

@@ -37,6 +37,7 @@ use crate::material::image::Image;
 use crate::material::library::Library;
 use crate::material::png::write_png8;
 use crate::render::exemplar::{ExemplarLight, exemplar_radiance};
+use crate::render::texture::flat_maps;
 use crate::services::ServiceConfig;
 use crate::services::synthetic::diffusion;
 use crate::stage::{ArtifactType, Port, Scope, StageContext, StageError, StageKind, Wiring};
@@ -249,15 +250,7 @@ pub fn exemplar_lights(ambient: f32, angle: f32, count: u32) -> Vec<ExemplarLigh
 /// the object. The headroom above it keeps most of a glossy material's sheen
 /// from clipping.
 pub fn exposure(lights: &[ExemplarLight]) -> f32 {
-    let n = 16;
-    let white = Maps {
-        size: n,
-        basecolor: Image::filled(n, &[diffusion::METER_ALBEDO.powf(1.0 / 2.2); 3]),
-        normal: Image::filled(n, &[0.0, 0.0, 1.0]),
-        roughness: Image::filled(n, &[1.0]),
-        metallic: Image::filled(n, &[0.0]),
-        height: None,
-    };
+    let white = flat_maps(16, [diffusion::METER_ALBEDO.powf(1.0 / 2.2); 3], 1.0, 0.0);
     let radiance = total_radiance(&white, lights);
     let mean =
         radiance.data.iter().map(|&v| f64::from(v)).sum::<f64>() / radiance.data.len() as f64;
@@ -322,23 +315,7 @@ fn repeat_maps(maps: &Maps, tiles: usize) -> Maps {
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// Flat maps of one colour, roughness and metalness.
-    fn flat(n: usize, rgb: [f32; 3], roughness: f32, metallic: f32) -> Maps {
-        Maps {
-            size: n,
-            basecolor: Image::filled(n, &rgb),
-            normal: Image::filled(n, &[0.0, 0.0, 1.0]),
-            roughness: Image::filled(n, &[roughness]),
-            metallic: Image::filled(n, &[metallic]),
-            height: None,
-        }
-    }
-
-    /// sRGB display value to linear light.
-    fn decode(v: f32) -> f32 {
-        crate::geometry::render::srgb_to_linear((v * 255.0).round() as u8)
-    }
+    use crate::geometry::render::{luma, srgb_decode};
 
     #[test]
     fn lights_spread_evenly_around_the_axis_and_keep_the_irradiance() {
@@ -378,8 +355,12 @@ mod tests {
     fn a_white_plane_is_exposed_as_the_references_meter_it() {
         let lights = exemplar_lights(DEFAULT_AMBIENT, DEFAULT_LIGHT_ANGLE, DEFAULT_LIGHTS);
         let white = diffusion::METER_ALBEDO.powf(1.0 / 2.2);
-        let img = render_lit(&flat(32, [white; 3], 1.0, 0.0), &lights, exposure(&lights));
-        let lin: Vec<f32> = img.data.iter().map(|&v| decode(v)).collect();
+        let img = render_lit(
+            &flat_maps(32, [white; 3], 1.0, 0.0),
+            &lights,
+            exposure(&lights),
+        );
+        let lin: Vec<f32> = img.data.iter().map(|&v| srgb_decode(v)).collect();
         let mean = lin.iter().sum::<f32>() / lin.len() as f32;
         assert!((mean - diffusion::EXPOSURE_TARGET).abs() < 0.01, "{mean}");
         // Distant lights light the plane evenly, unlike the point light at the camera.
@@ -388,7 +369,7 @@ mod tests {
             .fold((f32::MAX, 0.0f32), |(lo, hi), &v| (lo.min(v), hi.max(v)));
         assert!(hi / lo < 1.1, "{lo} .. {hi}");
         // A dark grey is encoded by the sRGB curve, not a plain 2.2 gamma.
-        let dark = flat(4, [0.1; 3], 1.0, 0.0);
+        let dark = flat_maps(4, [0.1; 3], 1.0, 0.0);
         let radiance = total_radiance(&dark, &lights).data[0] * exposure(&lights);
         let dark = render_lit(&dark, &lights, exposure(&lights));
         let srgb = f32::from(linear_to_srgb(radiance)) / 255.0;
@@ -400,19 +381,17 @@ mod tests {
     fn a_polished_metal_shows_its_colour_without_a_hot_spot() {
         // Polished copper: under DiffMat's light it is a blown disc in the
         // middle of a dark plane; under the studio lights, evenly its colour.
-        let copper = flat(64, [0.95, 0.64, 0.54], 0.15, 1.0);
+        let copper = flat_maps(64, [0.95, 0.64, 0.54], 0.15, 1.0);
         let spread = |lights: &[ExemplarLight]| {
             let img = render_lit(&copper, lights, exposure(lights));
             let lum = |x: usize, y: usize| {
                 let t = 3 * (y * 64 + x);
-                0.2126 * decode(img.data[t])
-                    + 0.7152 * decode(img.data[t + 1])
-                    + 0.0722 * decode(img.data[t + 2])
+                luma([0, 1, 2].map(|c| srgb_decode(img.data[t + c])))
             };
             let centre = lum(32, 32);
             let corners = [lum(0, 0), lum(63, 0), lum(0, 63), lum(63, 63)];
-            let red_over_blue = decode(img.data[3 * (32 * 64 + 32)])
-                / decode(img.data[3 * (32 * 64 + 32) + 2]).max(1e-6);
+            let red_over_blue = srgb_decode(img.data[3 * (32 * 64 + 32)])
+                / srgb_decode(img.data[3 * (32 * 64 + 32) + 2]).max(1e-6);
             (centre / corners.iter().sum::<f32>() * 4.0, red_over_blue)
         };
         let (camera, _) = spread(&exemplar_lights(DEFAULT_AMBIENT, 0.0, 1));

@@ -26,7 +26,7 @@ use super::warp::{ColourJitter, Misalignment};
 use super::{PartTruth, ViewTruth};
 use crate::export::tangents::vertex_tangents;
 use crate::geometry::render::{
-    SurfaceHit, linear_to_srgb, orthonormal_basis, ray_offset, render_pixels, srgb_to_linear,
+    SurfaceHit, linear_to_srgb, luma, orthonormal_basis, ray_offset, render_pixels, srgb_to_linear,
     trace_gbuffer,
 };
 use crate::geometry::{Bvh, Camera, Mesh, Ray};
@@ -339,11 +339,6 @@ pub fn render_clean(
             None => backdrop,
         }
     })
-}
-
-/// Rec. 709 luminance of a linear colour.
-fn luma(c: [f32; 3]) -> f32 {
-    0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2]
 }
 
 /// The backdrop under `lighting`: [`BACKGROUND`]'s grey in the colour of the

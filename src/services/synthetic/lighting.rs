@@ -93,7 +93,7 @@ fn colour_temperature(t: f32) -> [f32; 3] {
     let warm = [1.0, 0.72, 0.42];
     let cool = [0.93, 0.97, 1.0];
     let c: [f32; 3] = std::array::from_fn(|k| warm[k] + (cool[k] - warm[k]) * t);
-    let luminance = 0.2126 * c[0] + 0.7152 * c[1] + 0.0722 * c[2];
+    let luminance = crate::geometry::render::luma(c);
     c.map(|v| v / luminance)
 }
 
