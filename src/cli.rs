@@ -281,6 +281,11 @@ pub enum EvalCommand {
         /// Blur of stage 1's coarse pixel term at its start, in view sides (0: off).
         #[arg(long, default_value_t = crate::optim::fit::FitOptions::default().coarse_sigma)]
         coarse_sigma: f32,
+        /// Any other fit setting, named as the `materials.optimize` param of
+        /// the same name (`prior.weight=1e-4`, `joint_iters=80`); repeat for
+        /// several.
+        #[arg(long = "fit", value_name = "KEY=VALUE")]
+        fit: Vec<String>,
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
@@ -1129,11 +1134,24 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             start_uv_factor,
             light_warmup_iters,
             coarse_sigma,
+            fit,
             seed,
         } => {
             let library = match library(dirs) {
                 Ok(library) => library,
                 Err(code) => return code,
+            };
+            let base = crate::optim::fit::FitOptions {
+                light_warmup_iters,
+                coarse_sigma,
+                ..Default::default()
+            };
+            let fit = match override_fit_options(base, &fit) {
+                Ok(fit) => fit,
+                Err(err) => {
+                    eprintln!("error: `--fit`: {err}");
+                    return EXIT_INVALID;
+                }
             };
             let mut assignments = Vec::new();
             for pair in &parts_materials {
@@ -1152,11 +1170,7 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
                     light_jitter,
                     start_uv_factor,
                     seed,
-                    fit: crate::optim::fit::FitOptions {
-                        light_warmup_iters,
-                        coarse_sigma,
-                        ..Default::default()
-                    },
+                    fit,
                     ..Default::default()
                 },
                 csv,
@@ -1175,6 +1189,37 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             }
         }
     }
+}
+
+/// `base` with each `KEY=VALUE` of `sets` (a TOML value at a dotted key of
+/// [`crate::optim::fit::FitOptions`]) put in.
+fn override_fit_options(
+    base: crate::optim::fit::FitOptions,
+    sets: &[String],
+) -> Result<crate::optim::fit::FitOptions, String> {
+    fn merge(into: &mut toml::Table, from: toml::Table) {
+        for (key, value) in from {
+            match (into.get_mut(&key), value) {
+                (Some(toml::Value::Table(a)), toml::Value::Table(b)) => merge(a, b),
+                (_, value) => {
+                    into.insert(key, value);
+                }
+            }
+        }
+    }
+    if sets.is_empty() {
+        return Ok(base);
+    }
+    let mut table = toml::Table::try_from(&base).map_err(|e| e.to_string())?;
+    for set in sets {
+        let Some((key, value)) = set.split_once('=') else {
+            return Err(format!("`{set}`: expected KEY=VALUE"));
+        };
+        let line: toml::Table = toml::from_str(&format!("{} = {}", key.trim(), value.trim()))
+            .map_err(|e| format!("`{set}`: {}", e.message()))?;
+        merge(&mut table, line);
+    }
+    table.try_into().map_err(|e: toml::de::Error| e.message().to_string())
 }
 
 fn cmd_eval_run(
@@ -1243,5 +1288,33 @@ fn cmd_report(args: &WorkflowArgs, out: Option<&std::path::Path>) -> i32 {
             eprintln!("error: {err}");
             1
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::optim::fit::FitOptions;
+
+    #[test]
+    fn fit_overrides_set_nested_and_top_level_keys() {
+        let sets = ["prior.weight = 1e-4".to_string(), "joint_iters=7".to_string()];
+        let fit = override_fit_options(FitOptions::default(), &sets).unwrap();
+        assert_eq!(fit.prior.weight, 1e-4);
+        assert_eq!(fit.joint_iters, 7);
+        // Everything else keeps the base's values.
+        let base = FitOptions::default();
+        assert_eq!(fit.prior.material_sigma, base.prior.material_sigma);
+        assert_eq!(fit.material_iters, base.material_iters);
+    }
+
+    #[test]
+    fn fit_overrides_reject_unknown_keys_and_bad_values() {
+        let unknown = override_fit_options(FitOptions::default(), &["prior.wieght=1".into()]);
+        assert!(unknown.unwrap_err().contains("wieght"));
+        let bad = override_fit_options(FitOptions::default(), &["joint_iters=ten".into()]);
+        assert!(bad.unwrap_err().contains("joint_iters=ten"));
+        let no_value = override_fit_options(FitOptions::default(), &["joint_iters".into()]);
+        assert!(no_value.unwrap_err().contains("KEY=VALUE"));
     }
 }

@@ -110,7 +110,6 @@ crate::stage_params! {
         pub coarse_sigma: f32 = FitOptions::default().coarse_sigma,
         /// Weak priors toward the matched materials and the room's lights: `{weight, material_sigma, light_level_sigma, light_colour_sigma}` (weight 0: none).
         pub prior: PriorOptions = PriorOptions::default(),
-        /// Whether the lights move in stage 1 as well.
         /// Whether the lights move in stage 1 too (false: held, as in the paper).
         pub stage1_lights: bool = FitOptions::default().stage1_lights,
         /// Moves of each placement param (a pattern's `offset` or `phase`) tried either way at the start of stage 2; 0: none.
