@@ -222,3 +222,24 @@ fn eval_of_a_real_service_run_invents_nothing() {
     assert_eq!(lines.len(), 2, "header and an empty mean row: {csv}");
     assert_eq!(lines[1], "mean,,,,,,,,,,");
 }
+
+#[test]
+fn recover_names_an_unknown_fit_setting() {
+    let project = Project::new();
+    let mesh = crate::support::sweethome3d().join("table/table.obj");
+    let mesh = mesh.display().to_string();
+    let run = project.run(&[
+        "eval",
+        "recover",
+        "--mesh",
+        &mesh,
+        "--fit",
+        "prior.wieght=1",
+    ]);
+    assert_eq!(run.code(), 2, "{}", run.stderr());
+    let stderr = run.stderr();
+    assert!(
+        stderr.contains("--fit") && stderr.contains("wieght"),
+        "{stderr}"
+    );
+}
