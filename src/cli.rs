@@ -1219,7 +1219,9 @@ fn override_fit_options(
             .map_err(|e| format!("`{set}`: {}", e.message()))?;
         merge(&mut table, line);
     }
-    table.try_into().map_err(|e: toml::de::Error| e.message().to_string())
+    table
+        .try_into()
+        .map_err(|e: toml::de::Error| e.message().to_string())
 }
 
 fn cmd_eval_run(
@@ -1298,7 +1300,10 @@ mod tests {
 
     #[test]
     fn fit_overrides_set_nested_and_top_level_keys() {
-        let sets = ["prior.weight = 1e-4".to_string(), "joint_iters=7".to_string()];
+        let sets = [
+            "prior.weight = 1e-4".to_string(),
+            "joint_iters=7".to_string(),
+        ];
         let fit = override_fit_options(FitOptions::default(), &sets).unwrap();
         assert_eq!(fit.prior.weight, 1e-4);
         assert_eq!(fit.joint_iters, 7);
