@@ -13,6 +13,14 @@
 //! agent's answer. The argmin is the part's initial material, and its best
 //! scale sets the initial texture scale.
 //!
+//! A part in several pieces (four feet, the caps of a lamp's tubes) is
+//! compared on its largest piece, in that piece's box
+//! ([`MatchParams::largest_region`]): the box of all the pieces spans the
+//! object, and each piece would shrink to a few working pixels in it. The
+//! scales keep their meaning, exemplar pixels along the whole part's box
+//! ([`Query::span`]), so a small piece is compared with a small rectangle
+//! brought to the piece's own resolution.
+//!
 //! An exemplar may show several tiles of its material ([`Exemplar::with_tiles`];
 //! `library.exemplars` renders four): parts show one to four tiles across, and
 //! on a one-tile exemplar even the largest rectangle shows at most one, so no
@@ -41,7 +49,7 @@
 use super::net::normalised_blur;
 use super::{FeatureError, FeatureExtractor};
 use crate::geometry::render::{srgb_decode, srgb_encode};
-use crate::imaging::{Mask, Planar, Rect, bounding_box};
+use crate::imaging::{Mask, Planar, Rect, bounding_box, connected_components};
 use crate::render::exemplar::ExemplarLight;
 use crate::util::{Rng, derive_seed};
 use image::RgbImage;
@@ -156,6 +164,9 @@ pub struct MatchParams {
     /// same stretch of the crop on every layer (0: off). See
     /// [`DEFAULT_FEATURE_WINDOW`].
     pub feature_window: usize,
+    /// Compare only the part's largest connected region, in its own box
+    /// (see [`Query::span`]), rather than the box of all its pieces.
+    pub largest_region: bool,
 }
 
 /// The normalisation of eq. 1's feature maps ("normalized VGG feature map";
@@ -188,6 +199,7 @@ impl Default for MatchParams {
             normalisation: Normalisation::Layer,
             colour_weight: 0.0,
             feature_window: DEFAULT_FEATURE_WINDOW,
+            largest_region: true,
         }
     }
 }
@@ -335,8 +347,16 @@ pub fn flatten_point_light(image: &Planar) -> Planar {
 /// A part prepared for matching: the masked crop, the crop mask and their features.
 #[derive(Debug, Clone)]
 pub struct Query {
-    /// The bounding box of the part in the reference.
+    /// The bounding box, in the reference, of what is compared: the part, or
+    /// its largest region ([`MatchParams::largest_region`]).
     pub bbox: Rect,
+    /// How many times longer the whole part's box is than `bbox` (its longer
+    /// sides; 1 when `bbox` is the part's). A scale `s` stays what eq. 1
+    /// makes it, `s` exemplar pixels along the whole part's box, so the
+    /// rectangle laid over `bbox` is `s / span` long: the texture density
+    /// each scale stands for, and the scale reported, do not depend on which
+    /// region is compared.
+    pub span: f64,
     /// M'_ij resampled to the working size, as weights in `[0, 1]`.
     pub mask: Planar,
     /// The mask resampled to each feature layer's size: the loss weights.
@@ -449,7 +469,18 @@ pub fn prepare_query(
             mh: mask.height(),
         });
     }
-    let bbox = bounding_box(mask).ok_or(MatchError::EmptyMask)?;
+    let part_box = bounding_box(mask).ok_or(MatchError::EmptyMask)?;
+    let region = if params.largest_region {
+        largest_region(mask)
+    } else {
+        None
+    };
+    let (mask, bbox) = match &region {
+        Some((m, b)) => (m, *b),
+        None => (mask, part_box),
+    };
+    let span = f64::from(part_box.width.max(part_box.height))
+        / f64::from(bbox.width.max(bbox.height).max(1));
     let (ww, wh) = work_dims(bbox, params.work_size);
     let mut full = Planar::from_rgb(reference);
     if params.white_balance {
@@ -473,6 +504,7 @@ pub fn prepare_query(
         .collect::<Result<_, _>>()?;
     Ok(Query {
         bbox,
+        span,
         luminance: masked_luminance(&crop, &crop_mask),
         linear_colour: masked_linear_mean(&crop, &crop_mask),
         colour: local_colour(&crop, &crop_mask),
@@ -480,6 +512,31 @@ pub fn prepare_query(
         layer_masks,
         mask: crop_mask,
     })
+}
+
+/// The largest 8-connected region of a mask of several, alone, and its box;
+/// `None` for a mask of one region. A part in several pieces (four feet, the
+/// caps of a lamp's tubes) has a box that spans the object, mostly black, in
+/// which each piece shrinks to a few working pixels; one piece in its own
+/// box keeps its pixels and the texture's scale on it.
+fn largest_region(mask: &Mask) -> Option<(Mask, Rect)> {
+    let components = connected_components(mask);
+    if components.regions.len() < 2 {
+        return None;
+    }
+    let (index, region) = components
+        .regions
+        .iter()
+        .enumerate()
+        .max_by_key(|(i, r)| (r.pixels, std::cmp::Reverse(*i)))?;
+    let only = Mask::from_fn(mask.width(), mask.height(), |x, y| {
+        image::Luma([if components.label(x, y) == Some(index) {
+            255
+        } else {
+            0
+        }])
+    });
+    Some((only, region.bbox))
 }
 
 /// The features of `image` under `mask`, pooled as the params say.
@@ -704,6 +761,26 @@ fn wrapped_window(image: &Planar, x0: usize, y0: usize, width: usize, height: us
     })
 }
 
+/// An exemplar rectangle resampled to the working size `work` with no more
+/// detail than the crop it is compared with, which was `native` pixels in
+/// the reference: a crop too small for the extractor is enlarged
+/// ([`work_dims`]), and holds no detail finer than its own pixels, so the
+/// rectangle is first shrunk to that size and then enlarged the same way.
+/// (A rectangle shrunk straight to the working size would show texture the
+/// crop never can, and the flattest material would win small parts.)
+fn at_crop_resolution(
+    rect: &Planar,
+    native: (usize, usize),
+    work: (usize, usize),
+) -> Result<Planar, crate::imaging::ImagingError> {
+    if work.0 > native.0 || work.1 > native.1 {
+        rect.resize(native.0.max(1), native.1.max(1))?
+            .resize(work.0, work.1)
+    } else {
+        rect.resize(work.0, work.1)
+    }
+}
+
 /// Eq. 1 for one material before the rank weight: the per-scale means over K
 /// rectangles, and their sum.
 pub fn material_loss(
@@ -726,9 +803,10 @@ pub fn material_loss(
     let mut rng = Rng::new(seed);
     let mut per_scale = Vec::with_capacity(params.scales.len());
     for &s in &params.scales {
-        // The box's longer side spans `s` exemplar pixels.
-        let rw = ((f64::from(query.bbox.width) / long * f64::from(s)).round() as usize).max(1);
-        let rh = ((f64::from(query.bbox.height) / long * f64::from(s)).round() as usize).max(1);
+        // The whole part's box spans `s` exemplar pixels; the compared box, `s / span`.
+        let s = f64::from(s) / query.span.max(1.0);
+        let rw = ((f64::from(query.bbox.width) / long * s).round() as usize).max(1);
+        let rh = ((f64::from(query.bbox.height) / long * s).round() as usize).max(1);
         let (level, f) = exemplar.level_for(ww.max(wh) as f64 / rw.max(rh) as f64);
         let (lw, lh) = (
             ((rw as f64 * f).round() as usize).max(1),
@@ -749,9 +827,10 @@ pub fn material_loss(
             let x0 = place(rw, full.width, &mut rng) as f64;
             let y0 = place(rh, full.height, &mut rng) as f64;
             let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
-            let mut rect = wrapped_window(level, lx, ly, lw, lh)
-                .resize(ww, wh)
-                .map_err(|_| MatchError::EmptyMask)?;
+            let native = (query.bbox.width as usize, query.bbox.height as usize);
+            let mut rect =
+                at_crop_resolution(&wrapped_window(level, lx, ly, lw, lh), native, (ww, wh))
+                    .map_err(|_| MatchError::EmptyMask)?;
             balance_like(
                 &mut rect,
                 &query.mask,
@@ -986,6 +1065,111 @@ mod tests {
             // Reported in pixels of a one-tile exemplar: scale / side = tiles spanned.
             assert_eq!(best.best_scale, spanned * side, "{:?}", best.scale_losses);
         }
+    }
+
+    #[test]
+    fn a_part_in_pieces_is_compared_on_its_largest_and_scaled_to_all() {
+        let lib = library();
+        let texture = lib[0].image();
+        // Two exemplar pixels per reference pixel: a 64-pixel piece, and a
+        // 16-pixel one 48 pixels to its right, so that the whole part's box
+        // is 128 pixels long and spans 256 exemplar pixels.
+        let (w, h) = (176u32, 96u32);
+        let piece = |x: u32, y: u32| {
+            ((16..80).contains(&x) && (16..80).contains(&y))
+                || ((128..144).contains(&x) && (40..56).contains(&y))
+        };
+        let mask = Mask::from_fn(w, h, |x, y| {
+            image::Luma([if piece(x, y) { 255 } else { 0 }])
+        });
+        let image = Planar::from_fn(3, w as usize, h as usize, |c, x, y| {
+            if piece(x as u32, y as u32) {
+                texture.data[(c * 256 + (y * 2) % 256) * 256 + (x * 2) % 256]
+            } else {
+                0.5
+            }
+        })
+        .to_rgb();
+        let params = MatchParams {
+            rectangles: 2,
+            alpha: 1.0,
+            ..MatchParams::default()
+        };
+        let builtin = Builtin::new();
+        let query = prepare_query(&image, &mask, &builtin, &params).unwrap();
+        assert_eq!(
+            query.bbox,
+            Rect {
+                x: 16,
+                y: 16,
+                width: 64,
+                height: 64
+            }
+        );
+        assert_eq!(query.span, 2.0);
+        let all = categories(&["fabric", "tiles", "wood"]);
+        let pieces = match_part(&query, &lib, &all, &builtin, &params, 5).unwrap();
+        // The large piece alone is a part whose box spans 128 exemplar pixels.
+        let alone = Mask::from_fn(w, h, |x, y| {
+            image::Luma([if piece(x, y) && x < 100 { 255 } else { 0 }])
+        });
+        let single = prepare_query(&image, &alone, &builtin, &params).unwrap();
+        assert_eq!((single.bbox, single.span), (query.bbox, 1.0));
+        let one = match_part(&single, &lib, &all, &builtin, &params, 5).unwrap();
+        let (a, b) = (pieces.best().unwrap(), one.best().unwrap());
+        assert_eq!(
+            (a.material.as_str(), b.material.as_str()),
+            ("fine_stripes", "fine_stripes")
+        );
+        assert_eq!(
+            (a.best_scale, b.best_scale),
+            (256, 128),
+            "{:?} {:?}",
+            a.scale_losses,
+            b.scale_losses
+        );
+        // Off, the box of all the pieces is compared.
+        let whole = prepare_query(
+            &image,
+            &mask,
+            &builtin,
+            &MatchParams {
+                largest_region: false,
+                ..params
+            },
+        )
+        .unwrap();
+        assert_eq!((whole.bbox.width, whole.span), (128, 1.0));
+    }
+
+    #[test]
+    fn a_rectangle_for_a_small_crop_keeps_only_the_crops_detail() {
+        // 8-pixel checker cells: a crop 4 pixels across that spans the
+        // rectangle sees two cells per pixel, i.e. their mean.
+        let rect = checker(8, [1.0, 1.0, 1.0])
+            .crop(Rect {
+                x: 0,
+                y: 0,
+                width: 64,
+                height: 64,
+            })
+            .unwrap();
+        let mean = 0.55;
+        let small = at_crop_resolution(&rect, (4, 4), (16, 16)).unwrap();
+        assert_eq!((small.width, small.height), (16, 16));
+        assert!(
+            small.data.iter().all(|&v| (v - mean).abs() < 1e-5),
+            "{:?}",
+            &small.data[..16]
+        );
+        // Shrunk straight to the working size, the cells would still show.
+        let direct = rect.resize(16, 16).unwrap();
+        assert!(direct.data.iter().any(|&v| (v - mean).abs() > 0.3));
+        // A crop at least the working size: one plain resize.
+        assert_eq!(
+            at_crop_resolution(&rect, (32, 40), (16, 20)).unwrap(),
+            rect.resize(16, 20).unwrap()
+        );
     }
 
     #[test]

@@ -15,7 +15,10 @@ mod filters;
 mod ops;
 mod planar;
 
-pub use align::{AlignParams, align, align_parts, smallest_region_pixels};
+pub use align::{
+    AlignParams, BACKDROP_TOLERANCE, Silhouettes, align, align_parts, foreground, reference_mask,
+    register_radius, register_shift, shifted, smallest_region_pixels,
+};
 pub use components::{Components, Region, connected_components, remove_small_regions};
 pub use filters::{dilate, erode, median_filter};
 pub use ops::{

@@ -179,7 +179,7 @@ impl StageKind for AgentClassify {
     const KIND: &'static str = "agent.classify";
     /// Bump with every change of `prompts/material_agent.md` (a test pins its
     /// digest) or of the fallback's matching (4: sRGB decoding).
-    const VERSION: u32 = 4;
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Asks the material agent (a multimodal LLM, or the offline mock) which material categories each part is made of, most likely first (section 3.4): the part's aligned mask blended onto the reference beside the unmarked reference, the prompt of `prompts/material_agent.md`, a tolerant reply parser with one corrective retry, and the paper's fallback (a vote among the 10 lowest-loss library materials).";
     const SERVICE: Option<&'static str> = Some("agent");
 
@@ -337,14 +337,16 @@ impl Job<'_> {
     ) -> Result<(PartAnswer, Usage), StageError> {
         let part = self.part;
         let mut usage = Usage::default();
-        let (Some(view), Some(file)) = (part.view, part.file.as_ref()) else {
+        let (Some(view), Some(file)) = (part.view, part.seen_file()) else {
             return Ok((answer(&part.name, None, "unseen"), usage));
         };
         let reference = read_reference(self.refs, view)?;
         let mask = read_mask(self.masks_dir, file)?;
         let image = agent::prompt_image(&reference, &mask, params.mark_alpha)
             .map_err(|e| StageError::input(format!("part `{}`: {e}", part.name)))?;
-        image.save(self.prompts_dir.join(file)).map_err(|e| {
+        // Named after M_ij's file, whichever mask it shows.
+        let name = part.file.as_ref().unwrap_or(file);
+        image.save(self.prompts_dir.join(name)).map_err(|e| {
             StageError::io(format!(
                 "cannot write the prompt image of `{}`: {e}",
                 part.name

@@ -11,14 +11,26 @@
 //!   `{v}/mask.png`, `view_{v}_mask.png`, `mask_{v}.png`, `{v}_mask.png`;
 //! - `segment` (images): per part the Matcher mask (any PNG, set where >= 128),
 //!   found as the first of `part_{k}.png`, `{name}.png`, `view_{v}/part_{k}.png`,
-//!   `view_{v}/{name}.png` (k unpadded or padded to 3 digits).
+//!   `view_{v}/{name}.png` (k unpadded or padded to 3 digits);
+//! - `references` (images, optional): the reference of each selected view, as
+//!   `materials.match` reads it, whose object outline helps register M_R.
 //!
 //! Output `masks` (images): `part_{k:03}.png` (M_ij, 0/255, the view's size) and
 //! `index.json`: `{"parts": [{"index", "name", "view", "file", "rendered_pixels",
-//! "matcher_pixels", "aligned_pixels", "smallest_rendered_region", "fallback"}]}`.
+//! "matcher_pixels", "aligned_pixels", "smallest_rendered_region", "fallback",
+//! "reference_file", "reference_pixels", "shift"}]}`.
 //! When smoothing leaves nothing of a visible part, M_ij falls back to M_R AND
 //! the raw M_I, then to M_R alone, and `fallback` says which, so every visible
 //! part keeps a mask for the later stages.
+//!
+//! M_ij is where render and reference agree, which fitting renders needs; the
+//! reference is misaligned with the mesh by several pixels, and of a small or
+//! thin part the AND keeps a few pixels. So each part also gets
+//! `reference_{k:03}.png`, the part as the reference shows it: M_R moved by
+//! the `shift` `[dx, dy]` that lays it over M_I and, given the references,
+//! the rendered silhouette over the reference's foreground near the part,
+//! then cut by M_I ([`imaging::reference_mask`]); `materials.match` and
+//! `agent.classify` read the reference through it.
 
 use std::path::{Path, PathBuf};
 
@@ -41,6 +53,8 @@ crate::stage_params! {
         pub erosion_radius: u32 = imaging::align::DEFAULT_EROSION_RADIUS,
         /// Matcher regions smaller than beta * P_r are dropped (appendix "Smoothing Matcher Masks": 0.5).
         pub beta: f32 = imaging::align::DEFAULT_BETA,
+        /// Largest shift, as a fraction of the view's width either way, tried when laying M_R over the reference for the reference mask (0: none).
+        pub register_range: f32 = imaging::align::DEFAULT_REGISTER_RANGE,
     }
 }
 
@@ -71,6 +85,23 @@ pub(crate) struct AlignedPart {
     pub smallest_rendered_region: u32,
     /// `null`, `rendered_and_raw_matcher` or `rendered` (see the module docs).
     pub fallback: Option<String>,
+    /// The part as the reference shows it (see the module docs); older indexes have none.
+    #[serde(default)]
+    pub reference_file: Option<String>,
+    #[serde(default)]
+    pub reference_pixels: u64,
+    /// The shift `[dx, dy]` that lays M_R over M_I.
+    #[serde(default)]
+    pub shift: [i32; 2],
+}
+
+impl AlignedPart {
+    /// The mask of the part as the reference shows it, for what reads the
+    /// reference only (matching, the agent): the registered mask, or M_ij
+    /// in an index that has none.
+    pub fn seen_file(&self) -> Option<&String> {
+        self.reference_file.as_ref().or(self.file.as_ref())
+    }
 }
 
 /// The `index.json` of a `masks` folder.
@@ -181,8 +212,8 @@ impl StageKind for MasksAlign {
     type Params = MasksAlignParams;
 
     const KIND: &'static str = "masks.align";
-    const VERSION: u32 = 1;
-    const DOC: &'static str = "Smooths each part's Matcher mask (median filter, erosion, removal of regions under beta times the smallest region of the rendered mask) and intersects it with the rendered part mask: M_ij = M_R AND M_I (section 3.4, appendix \"Smoothing Matcher Masks\"). Writes one mask per part and an `index.json`.";
+    const VERSION: u32 = 2;
+    const DOC: &'static str = "Smooths each part's Matcher mask (median filter, erosion, removal of regions under beta times the smallest region of the rendered mask) and intersects it with the rendered part mask: M_ij = M_R AND M_I (section 3.4, appendix \"Smoothing Matcher Masks\"). Writes one mask per part, the part as the reference shows it (M_R shifted onto M_I, cut by it) and an `index.json`.";
 
     fn inputs(_params: &MasksAlignParams) -> Option<Vec<Port>> {
         Some(vec![
@@ -201,6 +232,12 @@ impl StageKind for MasksAlign {
                 ArtifactType::Images,
                 "masks.segment's Matcher mask per part",
             ),
+            Port::new(
+                "references",
+                ArtifactType::Images,
+                "the reference of each selected view, whose outline registers M_R",
+            )
+            .optional(),
         ])
     }
 
@@ -222,10 +259,18 @@ impl StageKind for MasksAlign {
             erosion_radius: params.erosion_radius,
             beta: params.beta,
         };
+        let job = Job {
+            views: &views,
+            segment: &segment,
+            references: ctx.input_opt("references"),
+            out: &out,
+            params: &align,
+            register_range: params.register_range,
+        };
         let entries: Vec<AlignedPart> = parts
             .par_iter()
             .enumerate()
-            .map(|(k, part)| align_one(k, part, &views, &segment, &out, &align))
+            .map(|(k, part)| job.align_one(k, part))
             .collect::<Result<_, _>>()?;
         let fallbacks = entries.iter().filter(|e| e.fallback.is_some()).count();
         ctx.note("parts", entries.len());
@@ -241,61 +286,120 @@ impl StageKind for MasksAlign {
     }
 }
 
-fn align_one(
-    k: usize,
-    part: &SelectedPart,
-    views: &Path,
-    segment: &Path,
-    out: &Path,
-    params: &AlignParams,
-) -> Result<AlignedPart, StageError> {
-    let mut entry = AlignedPart {
-        index: k,
-        name: part.name.clone(),
-        view: part.view,
-        file: None,
-        rendered_pixels: 0,
-        matcher_pixels: 0,
-        aligned_pixels: 0,
-        smallest_rendered_region: 0,
-        fallback: None,
-    };
-    let Some(view) = part.view else {
-        return Ok(entry);
-    };
-    let ids_path = view_file(views, view, "mask")?;
-    let rendered = part_mask(&read_image(&ids_path)?, k as u32 + 1, &ids_path)?;
-    let matcher_path = matcher_file(segment, k, &part.name, view)?;
-    let matcher = imaging::binarize(&read_image(&matcher_path)?.to_luma8(), 128);
-    let mut aligned = imaging::align(&rendered, &matcher, params).map_err(|e| {
-        StageError::input(format!(
-            "part `{}`: `{}` and `{}`: {e}",
-            part.name,
-            ids_path.display(),
-            matcher_path.display()
-        ))
-    })?;
-    entry.rendered_pixels = imaging::count_set(&rendered);
-    entry.matcher_pixels = imaging::count_set(&matcher);
-    entry.smallest_rendered_region = imaging::smallest_region_pixels(&rendered);
-    if imaging::count_set(&aligned) == 0 && entry.rendered_pixels > 0 {
-        let raw =
-            imaging::and(&rendered, &matcher).map_err(|e| StageError::internal(e.to_string()))?;
-        if imaging::count_set(&raw) > 0 {
-            aligned = raw;
-            entry.fallback = Some("rendered_and_raw_matcher".into());
-        } else {
-            aligned = rendered.clone();
-            entry.fallback = Some("rendered".into());
+/// What aligning one part reads and writes.
+struct Job<'a> {
+    views: &'a Path,
+    segment: &'a Path,
+    references: Option<&'a Path>,
+    out: &'a Path,
+    params: &'a AlignParams,
+    register_range: f32,
+}
+
+impl Job<'_> {
+    fn align_one(&self, k: usize, part: &SelectedPart) -> Result<AlignedPart, StageError> {
+        let (views, segment, out, params) = (self.views, self.segment, self.out, self.params);
+        let mut entry = AlignedPart {
+            index: k,
+            name: part.name.clone(),
+            view: part.view,
+            file: None,
+            rendered_pixels: 0,
+            matcher_pixels: 0,
+            aligned_pixels: 0,
+            smallest_rendered_region: 0,
+            fallback: None,
+            reference_file: None,
+            reference_pixels: 0,
+            shift: [0, 0],
+        };
+        let Some(view) = part.view else {
+            return Ok(entry);
+        };
+        let ids_path = view_file(views, view, "mask")?;
+        let ids = read_image(&ids_path)?;
+        let rendered = part_mask(&ids, k as u32 + 1, &ids_path)?;
+        let matcher_path = matcher_file(segment, k, &part.name, view)?;
+        let matcher = imaging::binarize(&read_image(&matcher_path)?.to_luma8(), 128);
+        let mismatch = |e: imaging::ImagingError| {
+            StageError::input(format!(
+                "part `{}`: `{}` and `{}`: {e}",
+                part.name,
+                ids_path.display(),
+                matcher_path.display()
+            ))
+        };
+        let mut aligned = imaging::align(&rendered, &matcher, params).map_err(mismatch)?;
+        let outline = match self.references {
+            Some(dir) => {
+                let reference = super::materials_match::read_reference(dir, view)?;
+                let object = object_mask(&ids, &ids_path)?;
+                Some((
+                    object,
+                    imaging::foreground(&reference, imaging::BACKDROP_TOLERANCE),
+                ))
+            }
+            None => None,
+        };
+        let silhouettes = outline
+            .as_ref()
+            .map(|(rendered, reference)| imaging::Silhouettes {
+                rendered,
+                reference,
+            });
+        let (seen, (dx, dy)) = imaging::reference_mask(
+            &rendered,
+            &matcher,
+            silhouettes,
+            params,
+            imaging::register_radius(self.register_range, rendered.width()),
+        )
+        .map_err(mismatch)?;
+        entry.rendered_pixels = imaging::count_set(&rendered);
+        entry.matcher_pixels = imaging::count_set(&matcher);
+        entry.smallest_rendered_region = imaging::smallest_region_pixels(&rendered);
+        if imaging::count_set(&aligned) == 0 && entry.rendered_pixels > 0 {
+            let raw = imaging::and(&rendered, &matcher)
+                .map_err(|e| StageError::internal(e.to_string()))?;
+            if imaging::count_set(&raw) > 0 {
+                aligned = raw;
+                entry.fallback = Some("rendered_and_raw_matcher".into());
+            } else {
+                aligned = rendered.clone();
+                entry.fallback = Some("rendered".into());
+            }
         }
+        entry.aligned_pixels = imaging::count_set(&aligned);
+        let file = format!("part_{k:03}.png");
+        aligned.save(out.join(&file)).map_err(|e| {
+            StageError::io(format!("cannot write `{}`: {e}", out.join(&file).display()))
+        })?;
+        entry.file = Some(file);
+        let file = format!("reference_{k:03}.png");
+        seen.save(out.join(&file)).map_err(|e| {
+            StageError::io(format!("cannot write `{}`: {e}", out.join(&file).display()))
+        })?;
+        entry.reference_pixels = imaging::count_set(&seen);
+        entry.reference_file = Some(file);
+        entry.shift = [dx, dy];
+        Ok(entry)
     }
-    entry.aligned_pixels = imaging::count_set(&aligned);
-    let file = format!("part_{k:03}.png");
-    aligned.save(out.join(&file)).map_err(|e| {
-        StageError::io(format!("cannot write `{}`: {e}", out.join(&file).display()))
-    })?;
-    entry.file = Some(file);
-    Ok(entry)
+}
+
+/// Where a part-id image shows any part.
+fn object_mask(ids: &DynamicImage, path: &Path) -> Result<Mask, StageError> {
+    let luma = match ids {
+        DynamicImage::ImageLuma16(_) | DynamicImage::ImageLuma8(_) => ids.to_luma16(),
+        _ => {
+            return Err(StageError::input(format!(
+                "part-id mask `{}` must be a one-channel 8- or 16-bit PNG",
+                path.display()
+            )));
+        }
+    };
+    Ok(GrayImage::from_fn(luma.width(), luma.height(), |x, y| {
+        Luma([if luma.get_pixel(x, y)[0] > 0 { 255 } else { 0 }])
+    }))
 }
 
 #[cfg(test)]
@@ -411,6 +515,24 @@ pub(crate) mod tests {
         let count = imaging::count_set(&m);
         assert!((37 * 13 - 12..=37 * 13).contains(&count), "{count}");
         assert!(!imaging::is_set(&m, 3, 3));
+        // As the reference shows it: the seat moved onto the Matcher's, whose
+        // whole eroded interior it keeps (columns 13..51, rows 27..40).
+        assert_eq!(seat.shift, [2, 1]);
+        let seen = image::open(
+            staging
+                .join("masks")
+                .join(seat.reference_file.as_ref().unwrap()),
+        )
+        .unwrap()
+        .to_luma8();
+        let bbox = imaging::bounding_box(&seen).unwrap();
+        assert_eq!((bbox.x, bbox.y, bbox.width, bbox.height), (13, 27, 38, 13));
+        assert_eq!(seat.reference_pixels, imaging::count_set(&seen));
+        // The knob the Matcher missed: no shift, the rendered knob itself.
+        assert_eq!(
+            (index.parts[2].shift, index.parts[2].reference_pixels),
+            ([0, 0], 4)
+        );
         assert_eq!(index.parts[2].fallback.as_deref(), Some("rendered"));
         assert_eq!(index.parts[2].aligned_pixels, 4);
         assert!(index.parts[3].file.is_none());

@@ -72,6 +72,8 @@ crate::stage_params! {
         pub colour_weight: f64 = 0.0,
         /// Radius, in working pixels, over which feature maps are averaged before they are compared, the same stretch of the crop on every layer (0: off; 8 suits `unpooled` features, 0 `builtin` ones, which pool themselves).
         pub feature_window: usize = matching::UNPOOLED_FEATURE_WINDOW,
+        /// Compare only the largest connected piece of a part in several, in its own box, with rectangles shortened in proportion (scales stay exemplar pixels along the whole part's box).
+        pub largest_region: bool = true,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
     }
@@ -91,6 +93,7 @@ impl MaterialsMatchParams {
             normalisation: self.normalisation,
             colour_weight: self.colour_weight,
             feature_window: self.feature_window,
+            largest_region: self.largest_region,
         }
     }
 }
@@ -312,7 +315,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 6;
+    const VERSION: u32 = 7;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
@@ -385,7 +388,7 @@ impl StageKind for MaterialsMatch {
                 .find(|a| a.name == part.name)
                 .map(|a| a.categories.clone())
                 .unwrap_or_default();
-            let (Some(view), Some(file)) = (part.view, part.file.as_ref()) else {
+            let (Some(view), Some(file)) = (part.view, part.seen_file()) else {
                 parts.push(unseen(&part.name, &ranked, &exemplars, &mp));
                 continue;
             };

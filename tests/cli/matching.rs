@@ -66,7 +66,7 @@ inputs = { selection = "views.selection", views = "views.views", references = "r
 
 [stage.align]
 kind = "masks.align"
-inputs = { selection = "views.selection", views = "views.views", segment = "segment.masks" }
+inputs = { selection = "views.selection", views = "views.views", segment = "segment.masks", references = "references.references" }
 
 [stage.agent]
 kind = "agent.classify"
