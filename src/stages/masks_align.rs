@@ -539,6 +539,59 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn the_references_outline_places_a_part_the_matcher_missed() {
+        let dir = tempfile::tempdir().unwrap();
+        let (sel, views, seg) = write_fixture(dir.path());
+        // The reference shows the object 2 right and 1 down on a grey backdrop.
+        let ids = image::open(views.join("view_0/mask.png"))
+            .unwrap()
+            .to_luma16();
+        let refs = dir.path().join("refs");
+        std::fs::create_dir_all(&refs).unwrap();
+        image::RgbImage::from_fn(64, 48, |x, y| {
+            let id = (x >= 2 && y >= 1).then(|| ids.get_pixel(x - 2, y - 1)[0]);
+            image::Rgb(match id {
+                Some(1) => [180, 40, 40],
+                Some(2) => [40, 40, 160],
+                Some(3) => [20, 20, 20],
+                _ => [200, 200, 200],
+            })
+        })
+        .save(refs.join("view_0.png"))
+        .unwrap();
+        let staging = dir.path().join("staging");
+        std::fs::create_dir_all(&staging).unwrap();
+        run_stage::<MasksAlign>(
+            &MasksAlignParams::default(),
+            &[
+                ("selection", &sel),
+                ("views", &views),
+                ("segment", &seg),
+                ("references", &refs),
+            ],
+            &staging,
+            None,
+            None,
+        )
+        .unwrap();
+        let index = MasksIndex::read(&staging.join("masks")).unwrap();
+        // The knob's Matcher mask is empty: only the outline places it.
+        let knob = &index.parts[2];
+        assert_eq!((knob.shift, knob.reference_pixels), ([2, 1], 4));
+        let seen = image::open(staging.join("masks").join(knob.seen_file().unwrap()))
+            .unwrap()
+            .to_luma8();
+        let bbox = imaging::bounding_box(&seen).unwrap();
+        assert_eq!((bbox.x, bbox.y, bbox.width, bbox.height), (57, 6, 2, 2));
+        // M_ij itself is unchanged: the rendered knob, as without references.
+        assert_eq!(
+            (knob.fallback.as_deref(), knob.aligned_pixels),
+            (Some("rendered"), 4)
+        );
+        assert_eq!(index.parts[0].shift, [2, 1]);
+    }
+
+    #[test]
     fn missing_files_name_what_was_looked_for() {
         let dir = tempfile::tempdir().unwrap();
         let (sel, views, seg) = write_fixture(dir.path());
