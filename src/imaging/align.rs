@@ -185,8 +185,9 @@ pub fn register_shift(
         .filter(|&(x, y)| !super::is_set(rendered, x as u32, y as u32))
         .collect();
     let (w, h) = (matcher.width() as i32, matcher.height() as i32);
+    // Straight on the pixel bytes: this runs for every pixel at every shift.
     let at = |m: &Mask, x: i32, y: i32| {
-        x >= 0 && y >= 0 && x < w && y < h && super::is_set(m, x as u32, y as u32)
+        x >= 0 && y >= 0 && x < w && y < h && m.as_raw()[(y * w + x) as usize] >= 128
     };
     let hits = |pixels: &[(i32, i32)], dx: i32, dy: i32| -> i64 {
         pixels
