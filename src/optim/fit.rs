@@ -387,15 +387,36 @@ pub fn search_uv_scales(
                 ..p.clone()
             })
             .collect();
-        let result = fit(
+        let mut graphs = fit(
             views,
             &trial_parts,
             radiance,
             extractor,
             &trial_options,
             |_, _| true,
-        )?;
-        let textures = evaluate(&mut result.graphs.iter());
+        )?
+        .graphs;
+        // Each candidate with its pattern in its best place: a pattern of
+        // sparse features (a board's joints) misplaced at the right scale
+        // scores worse than one twice as dense, which has a joint wherever
+        // the reference has one.
+        if options.placement_steps > 0 {
+            search_placements(
+                views,
+                &trial_parts,
+                &mut graphs,
+                scales,
+                radiance,
+                extractor,
+                &options.weights,
+                (
+                    options.placement_steps,
+                    options.placement_step,
+                    options.map_size,
+                ),
+            )?;
+        }
+        let textures = evaluate(&mut graphs.iter());
         let scores = score(scales, &textures)?;
         Ok((textures, scores))
     };

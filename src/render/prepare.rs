@@ -13,7 +13,8 @@
 //! UVs, Gram-Schmidt against the interpolated normal), the unit direction to
 //! the camera, and per light
 //! - a fixed set of `n x n` stratified, jittered samples on the light, each
-//!   with its direction, half vector, Fresnel weight `(1 - v.h)^5` and
+//!   with its direction, half vector (toward the centre of the sample's
+//!   cell, where the specular lobe is aimed), Fresnel weight `(1 - v.h)^5` and
 //!   measure `cos_light A / (n^2 d^2)`, kept only when unoccluded and above
 //!   the surface (the shadow ray runs through the object and the room);
 //! - the second bounce, light -> floor or wall -> object: the irradiance the
@@ -151,7 +152,7 @@ impl SceneGeometry {
                 (0..lights)
                     .map(|l| {
                         let mut e = 0.0;
-                        for_light_samples(&self.scene.lights[l], ns, &mut rng, |y, w| {
+                        for_light_samples(&self.scene.lights[l], ns, &mut rng, |y, _, w| {
                             let d = y - origin;
                             let dist = d.length();
                             let dir = d / dist;
@@ -203,19 +204,21 @@ impl SceneGeometry {
     }
 }
 
-/// Calls `f(point, area / n^2)` for `n x n` stratified, jittered points of `light`.
+/// Calls `f(point, centre, area / n^2)` for `n x n` stratified, jittered
+/// points of `light` and the centres of their cells.
 fn for_light_samples(
     light: &super::scene::AreaLight,
     n: u32,
     rng: &mut Rng,
-    mut f: impl FnMut(Vec3, f32),
+    mut f: impl FnMut(Vec3, Vec3, f32),
 ) {
     let w = light.area() / (n * n) as f32;
     for j in 0..n {
         for i in 0..n {
             let a = (i as f32 + rng.next_f32()) / n as f32;
             let b = (j as f32 + rng.next_f32()) / n as f32;
-            f(light.point(a, b), w);
+            let centre = light.point((i as f32 + 0.5) / n as f32, (j as f32 + 0.5) / n as f32);
+            f(light.point(a, b), centre, w);
         }
     }
 }
@@ -225,7 +228,9 @@ fn for_light_samples(
 pub struct LightSample {
     /// Unit direction to the sample point.
     pub dir: Vec3,
-    /// `normalize(dir + view)`.
+    /// `normalize(c + view)`, `c` the direction to the centre of the sample's
+    /// cell of the light: where the specular lobe is aimed (see
+    /// [`super::shade`]).
     pub half: Vec3,
     /// `cos_light * area / (n^2 d^2)`: the sample's share of solid angle.
     pub weight: f32,
@@ -368,7 +373,7 @@ fn light_samples(
     let mut out = Vec::with_capacity((n * n) as usize * geometry.light_count());
     for (l, light) in geometry.scene.lights.iter().enumerate() {
         let ln = light.normal();
-        for_light_samples(light, n, rng, |y, w| {
+        for_light_samples(light, n, rng, |y, centre, w| {
             let d = y - origin;
             let dist = d.length();
             let dir = d / dist;
@@ -379,7 +384,10 @@ fn light_samples(
             if geometry.blocked(origin, dir, dist) {
                 return;
             }
-            let half = (dir + view).normalize_or_zero();
+            // The specular lobe is aimed at the cell's centre (the
+            // shading widens it to the cell), so that neighbouring pixels
+            // see one highlight instead of their own jitter.
+            let half = ((centre - origin).normalize_or_zero() + view).normalize_or_zero();
             out.push(LightSample {
                 dir,
                 half,

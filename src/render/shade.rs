@@ -20,8 +20,19 @@
 //! radiance `E_l / pi`: the diffuse lobe integrates to `(1 - m) a` and the
 //! specular lobe to `F0 A + B`, the split-sum directional albedo of GGX in
 //! Karis's analytic fit ("Physically based shading on mobile", 2014). The
-//! render is linear in each light's RGB intensity `I_l`. Display values are
-//! `clamp(L, 0, 1)^(1/2.2)`, as in the exemplar.
+//! render is linear in each light's RGB intensity `I_l`.
+//!
+//! Each light sample stands for a cell of its light, of solid angle `w_s`,
+//! and its specular term is the lobe's integral over that cell: `D` is
+//! aimed at the cell's centre (its half vector is the centre's, see
+//! [`super::prepare`]) and evaluated with `alpha^2 + w_s / (4 pi)`, the
+//! lobe convolved with the cell (the half vector moves half the cell's
+//! angle). Without it, a lobe narrower than a cell (roughness under about
+//! 0.2 for the room's lights at 2 x 2 samples) is a spike that each pixel's
+//! jittered samples hit or miss, and a glossy part renders as sparkle noise
+//! that a fit chases pixel by pixel; with it, the cells' blobs tile the
+//! light's mirror image, the same in neighbouring pixels, as a glossy
+//! surface shows it. Lobes much wider than a cell are unchanged.
 //!
 //! The forward pass can record, per pixel, the Jacobian of the three
 //! radiance channels w.r.t. the eight texel values it read (base colour,
@@ -44,6 +55,11 @@ const GAMMA: f32 = 2.2;
 const F0_DIELECTRIC: f32 = 0.04;
 /// Floor on cosines and GGX alpha, as in the exemplar.
 const EPS: f32 = 1e-4;
+/// Added to GGX `alpha^2` per steradian of a light sample's patch: a patch of
+/// solid angle `w` spans an angle of about `sqrt(w / pi)` around the
+/// sample, which moves the half vector half as far, so its lobe is widened
+/// by `w / (4 pi)` in `alpha^2`.
+const LOBE_WIDENING: f32 = 1.0 / (4.0 * PI);
 const PI: f32 = std::f32::consts::PI;
 
 /// Pixel bands of the adjoint, each with its own gradient buffers, summed
@@ -228,8 +244,11 @@ fn shade_pixel(
         }
         let nl = nl.at_least(EPS);
         let nh = dot(s.half).at_least(0.0);
-        let den = nh * nh * (a2 + -1.0) + 1.0;
-        let d = a2 / (den * den * PI);
+        // The lobe widened by the sample's patch of the light (see the
+        // module doc).
+        let a2s = a2 + s.weight * LOBE_WIDENING;
+        let den = nh * nh * (a2s + -1.0) + 1.0;
+        let d = a2s / (den * den * PI);
         let spec = d * g1(nl) * common * s.weight;
         let l = s.light as usize;
         sd[l] += nl * s.weight;
@@ -643,6 +662,55 @@ pub(crate) mod tests {
             })
             .collect();
         (maps, g.lights)
+    }
+
+    #[test]
+    fn a_glossy_metal_is_smooth_under_few_light_samples() {
+        // Polished metal (roughness 0.1: a GGX lobe far narrower than a
+        // quarter of a room light) at 2 x 2 samples per light and at 12 x 12:
+        // with the lobes aimed at their cells and widened to them, the image
+        // is about as smooth from pixel to pixel as with many samples, and as
+        // bright (with jittered, unwidened lobes the steps between
+        // neighbours were several times larger).
+        let mesh = three_part_cube();
+        let scene = Scene::adaptive(&mesh.bounds().unwrap(), &RoomOptions::default());
+        let side = 48;
+        // From above, the top face mirrors the top light.
+        let camera = Camera::look_at(Vec3::new(0.05, 2.0, 0.1), Vec3::ZERO, 30.0, side, side);
+        let render = |light_samples| {
+            let options = RenderOptions {
+                light_samples,
+                ..RenderOptions::default()
+            };
+            let geometry = SceneGeometry::new(&mesh, &scene, &options).unwrap();
+            let view = PreparedView::new(&geometry, &mesh, &camera, &options);
+            let texture = Texture::from_maps(&flat_maps(4, [0.9; 3], 0.1, 1.0));
+            let material = PartMaterial {
+                texture: &texture,
+                uv_scale: 1.0,
+            };
+            let shaded = shade(&view, &[material; 3], &scene.radiances(), None, false);
+            let image: std::collections::BTreeMap<u32, f32> = shaded
+                .records
+                .iter()
+                .zip(&shaded.radiance)
+                .map(|(&r, c)| (view.pixels[r as usize].index, c[0]))
+                .collect();
+            // The mean level, and the mean step between neighbours in a row.
+            let level = image.values().sum::<f32>() / image.len() as f32;
+            let steps: Vec<f32> = image
+                .iter()
+                .filter(|(i, _)| *i % side != side - 1)
+                .filter_map(|(i, a)| image.get(&(i + 1)).map(|b| (a - b).abs()))
+                .collect();
+            (level, steps.iter().sum::<f32>() / steps.len() as f32)
+        };
+        let ((few_level, few_steps), (many_level, many_steps)) = (render(2), render(12));
+        assert!(few_steps < 1.5 * many_steps, "{few_steps} {many_steps}");
+        assert!(
+            (few_level / many_level - 1.0).abs() < 0.2,
+            "{few_level} {many_level}"
+        );
     }
 
     #[test]

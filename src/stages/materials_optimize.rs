@@ -278,8 +278,10 @@ impl StageKind for MaterialsOptimize {
 
     const KIND: &'static str = "materials.optimize";
     // 3: weak priors, lights in stage 1, the placement search; 4: UV-scale
-    // trials longer, at larger steps, scored on the pattern alone.
-    const VERSION: u32 = 4;
+    // trials longer, at larger steps, scored on the pattern alone; 5:
+    // specular lobes aimed at and widened to their light cells, placements
+    // searched in the UV-scale trials.
+    const VERSION: u32 = 5;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); weak Gaussian priors toward the matched materials and the room's lights (a MAP fit, so that a colour cast the images cannot place is split by what is expected); Adam, stage 1 materials and (at small steps) lights, stage 2 both, the patterns' offsets and phases chosen by trial at the start of stage 2; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
