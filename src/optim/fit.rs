@@ -318,8 +318,9 @@ fn lights_from_log(log_light: &[f32]) -> Vec<[f32; 3]> {
 /// colours settle), every `uv_scale * f` of the factors is scored
 /// ([`part_scores`] in the part's view) with those fitted graphs, and the
 /// best [`FitOptions::uv_scale_trials`] per part get a short fit of their
-/// own. A scale replaces the initial one only when its score after its fit
-/// beats the initial scale's by [`FitOptions::uv_scale_margin`].
+/// own, then their pattern's placement (see [`super::placement`]). A scale
+/// replaces the initial one only when its score after its fit beats the
+/// initial scale's by [`FitOptions::uv_scale_margin`].
 ///
 /// Every score here is of the pattern alone ([`Score::Pattern`]): each
 /// part's mean colour is moved to the reference's before comparing. The
