@@ -318,8 +318,9 @@ fn lights_from_log(log_light: &[f32]) -> Vec<[f32; 3]> {
 /// colours settle), every `uv_scale * f` of the factors is scored
 /// ([`part_scores`] in the part's view) with those fitted graphs, and the
 /// best [`FitOptions::uv_scale_trials`] per part get a short fit of their
-/// own. A scale replaces the initial one only when its score after its fit
-/// beats the initial scale's by [`FitOptions::uv_scale_margin`].
+/// own, then their pattern's placement (see [`super::placement`]). A scale
+/// replaces the initial one only when its score after its fit beats the
+/// initial scale's by [`FitOptions::uv_scale_margin`].
 ///
 /// Every score here is of the pattern alone ([`Score::Pattern`]): each
 /// part's mean colour is moved to the reference's before comparing. The
@@ -387,15 +388,36 @@ pub fn search_uv_scales(
                 ..p.clone()
             })
             .collect();
-        let result = fit(
+        let mut graphs = fit(
             views,
             &trial_parts,
             radiance,
             extractor,
             &trial_options,
             |_, _| true,
-        )?;
-        let textures = evaluate(&mut result.graphs.iter());
+        )?
+        .graphs;
+        // Each candidate with its pattern in its best place: a pattern of
+        // sparse features (a board's joints) misplaced at the right scale
+        // scores worse than one twice as dense, which has a joint wherever
+        // the reference has one.
+        if options.placement_steps > 0 {
+            search_placements(
+                views,
+                &trial_parts,
+                &mut graphs,
+                scales,
+                radiance,
+                extractor,
+                &options.weights,
+                (
+                    options.placement_steps,
+                    options.placement_step,
+                    options.map_size,
+                ),
+            )?;
+        }
+        let textures = evaluate(&mut graphs.iter());
         let scores = score(scales, &textures)?;
         Ok((textures, scores))
     };
