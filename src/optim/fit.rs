@@ -140,6 +140,14 @@ impl Default for FitOptions {
     }
 }
 
+impl FitOptions {
+    /// The placement search's `(steps, step, map_size)` (see
+    /// [`search_placements`]; no steps: no search).
+    fn placement_grid(&self) -> (usize, f32, usize) {
+        (self.placement_steps, self.placement_step, self.map_size)
+    }
+}
+
 /// Half-octave steps over four octaves around the initial scale: the
 /// matching stage's scale is a coarse estimate (three scales an octave
 /// apart, read through a footprint), and a periodic texture's scale has no
@@ -401,22 +409,16 @@ pub fn search_uv_scales(
         // sparse features (a board's joints) misplaced at the right scale
         // scores worse than one twice as dense, which has a joint wherever
         // the reference has one.
-        if options.placement_steps > 0 {
-            search_placements(
-                views,
-                &trial_parts,
-                &mut graphs,
-                scales,
-                radiance,
-                extractor,
-                &options.weights,
-                (
-                    options.placement_steps,
-                    options.placement_step,
-                    options.map_size,
-                ),
-            )?;
-        }
+        search_placements(
+            views,
+            &trial_parts,
+            &mut graphs,
+            scales,
+            radiance,
+            extractor,
+            &options.weights,
+            options.placement_grid(),
+        )?;
         let textures = evaluate(&mut graphs.iter());
         let scores = score(scales, &textures)?;
         Ok((textures, scores))
@@ -636,11 +638,7 @@ fn fit_dyn(
                 &lights_from_log(&log_light),
                 extractor,
                 &options.weights,
-                (
-                    options.placement_steps,
-                    options.placement_step,
-                    options.map_size,
-                ),
+                options.placement_grid(),
             )?;
             for (k, &p) in fitted.iter().enumerate() {
                 let values = graphs[p].params();
