@@ -1,6 +1,6 @@
 //! Top-1/top-3 matching accuracy over the whole procedural library with an
 //! oracle agent (see `texpro_flow::features::eval`):
-//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --weights vgg16.safetensors]`.
+//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --scale-pooling sum|min --weights vgg16.safetensors]`.
 
 use std::time::Instant;
 use texpro_flow::features::eval::{AccuracyParams, library_accuracy};
@@ -24,6 +24,13 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(c) = arg("--answered") {
         params.answered_categories = c.parse()?;
+    }
+    if let Some(p) = arg("--scale-pooling") {
+        params.matching.scale_pooling = match p.as_str() {
+            "sum" => texpro_flow::features::matching::ScalePooling::Sum,
+            "min" => texpro_flow::features::matching::ScalePooling::Min,
+            other => anyhow::bail!("--scale-pooling: `{other}` is neither `sum` nor `min`"),
+        };
     }
     params.dump = arg("--dump").map(Into::into);
     if let Some(c) = arg("--categories") {

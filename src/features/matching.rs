@@ -8,10 +8,11 @@
 //! (128, 256, 512 exemplar pixels along the box's longer side, with the box's
 //! aspect ratio), resampled to the crop's size and masked by M'_ij. The loss is
 //! the eq. 1 feature distance between the crop and each rectangle, averaged over
-//! the K rectangles and summed over the scales, then weighted by
-//! alpha^(rank - 1), rank being the place of the material's category in the
-//! agent's answer. The argmin is the part's initial material, and its best
-//! scale sets the initial texture scale.
+//! the K rectangles, taken at the material's best scale (eq. 1 as printed sums
+//! over the scales, which favours plain materials: see [`ScalePooling`]), then
+//! weighted by alpha^(rank - 1), rank being the place of the material's
+//! category in the agent's answer. The argmin is the part's initial material,
+//! and its best scale sets the initial texture scale.
 //!
 //! A part in several pieces (four feet, the caps of a lamp's tubes) is
 //! compared on its largest piece, in that piece's box
@@ -167,6 +168,32 @@ pub struct MatchParams {
     /// Compare only the part's largest connected region, in its own box
     /// (see [`Query::span`]), rather than the box of all its pieces.
     pub largest_region: bool,
+    /// How the per-scale losses make a material's loss (see [`ScalePooling`]).
+    pub scale_pooling: ScalePooling,
+}
+
+/// How a material's per-scale losses are combined into its eq. 1 loss.
+///
+/// Eq. 1 as printed sums over the three scales, and the winning scale then
+/// sets the part's UV scale. But a part shows its texture at one density:
+/// the sum charges the true material for the two scales that are not the
+/// part's, 2x and 4x off, where its pattern disagrees with the part, while a
+/// plain material looks the same at every scale and pays nothing for them.
+/// So the sum favours plain materials over the part's own (black leather over
+/// black marble, cork over autumn leaves). Judging every material at its best
+/// scale, the joint argmin over material and scale, measured better on the
+/// synthetic Sweet Home 3D references (seeds 0-11, 348 parts, oracle agent):
+/// top-1 64.9% against 64.1%, top-3 89.4% against 87.9%, category 89.7%
+/// against 88.2%; and on the library benchmark (`examples/match_accuracy.rs`,
+/// 81 cases): top-1 69.1% against 67.9%, top-3 93.8% against 92.6%.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ScalePooling {
+    /// Eq. 1 as printed: the sum over the scales.
+    Sum,
+    /// The best scale's loss: each material is judged at the scale that
+    /// suits it, the scale the match reports (the default).
+    Min,
 }
 
 /// The normalisation of eq. 1's feature maps ("normalized VGG feature map";
@@ -200,6 +227,7 @@ impl Default for MatchParams {
             colour_weight: 0.0,
             feature_window: DEFAULT_FEATURE_WINDOW,
             largest_region: true,
+            scale_pooling: ScalePooling::Min,
         }
     }
 }
@@ -380,7 +408,8 @@ pub struct Candidate {
     pub category: String,
     /// The category's place in the answer, from 1.
     pub rank: usize,
-    /// Eq. 1 before the rank weight: per-scale mean over rectangles, summed over scales.
+    /// Eq. 1 before the rank weight: the per-scale means over rectangles,
+    /// pooled over the scales ([`MatchParams::scale_pooling`]).
     pub raw_loss: f64,
     /// Eq. 1: `alpha^(rank - 1) * raw_loss`.
     pub loss: f64,
@@ -812,25 +841,11 @@ pub fn material_loss(
             ((rw as f64 * f).round() as usize).max(1),
             ((rh as f64 * f).round() as usize).max(1),
         );
-        let mut sum = 0.0;
-        for _ in 0..params.rectangles {
-            // Inside the exemplar when the rectangle fits (the lit render is
-            // not stationary: its highlight and falloff would seam when wrapped);
-            // wrapped over the tileable texture when it does not.
-            let place = |len: usize, size: usize, rng: &mut Rng| {
-                if len <= size {
-                    rng.below((size - len + 1) as u64)
-                } else {
-                    rng.below(size as u64)
-                }
-            };
-            let x0 = place(rw, full.width, &mut rng) as f64;
-            let y0 = place(rh, full.height, &mut rng) as f64;
-            let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
-            let native = (query.bbox.width as usize, query.bbox.height as usize);
+        let native = (query.bbox.width as usize, query.bbox.height as usize);
+        // Eq. 1's distance of one window of the exemplar, brought to the crop.
+        let score = |window: Planar| -> Result<f64, MatchError> {
             let mut rect =
-                at_crop_resolution(&wrapped_window(level, lx, ly, lw, lh), native, (ww, wh))
-                    .map_err(|_| MatchError::EmptyMask)?;
+                at_crop_resolution(&window, native, (ww, wh)).map_err(|_| MatchError::EmptyMask)?;
             balance_like(
                 &mut rect,
                 &query.mask,
@@ -844,14 +859,14 @@ pub fn material_loss(
                 params.exposure_range,
             );
             let features = part_features(&rect, &query.mask, extractor, params)?;
-            sum += masked_distance(
+            let mut distance = masked_distance(
                 &query.features,
                 &features,
                 &query.layer_masks,
                 params.normalisation,
             )?;
             if params.colour_weight > 0.0 {
-                sum += params.colour_weight
+                distance += params.colour_weight
                     * masked_distance(
                         std::slice::from_ref(&query.colour),
                         &[local_colour(&rect, &query.mask)],
@@ -859,10 +874,32 @@ pub fn material_loss(
                         Normalisation::Plain,
                     )?;
             }
+            Ok(distance)
+        };
+        // Inside the exemplar when the rectangle fits (the lit render is not
+        // stationary: its highlight and falloff would seam when wrapped);
+        // wrapped over the tileable texture when it does not.
+        let place = |len: usize, size: usize, rng: &mut Rng| {
+            if len <= size {
+                rng.below((size - len + 1) as u64)
+            } else {
+                rng.below(size as u64)
+            }
+        };
+        let mut sum = 0.0;
+        for _ in 0..params.rectangles {
+            let x0 = place(rw, full.width, &mut rng) as f64;
+            let y0 = place(rh, full.height, &mut rng) as f64;
+            let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
+            sum += score(wrapped_window(level, lx, ly, lw, lh))?;
         }
         per_scale.push(sum / params.rectangles as f64);
     }
-    Ok((per_scale.iter().sum(), per_scale))
+    let total = match params.scale_pooling {
+        ScalePooling::Sum => per_scale.iter().sum(),
+        ScalePooling::Min => per_scale.iter().copied().fold(f64::INFINITY, f64::min),
+    };
+    Ok((total, per_scale))
 }
 
 /// Matches a part against the exemplars of the ranked categories (most likely
@@ -1452,6 +1489,59 @@ mod tests {
         };
         let (without, with) = (ratio(0), ratio(4));
         assert!(with < 1.0 && with < without, "{without} -> {with}");
+    }
+
+    #[test]
+    fn a_material_judged_at_its_best_scale_beats_a_plain_one() {
+        // The part shows four checker cells across; rectangles at 2x and 4x
+        // the scale show eight and sixteen, which disagree with it, while a
+        // flat material of its mean colour looks the same at every scale.
+        let checkered = checker(32, [0.8, 0.6, 0.4]);
+        let flat = Planar::from_fn(3, 256, 256, |c, _, _| [0.8, 0.6, 0.4][c] * 0.55);
+        let lib = vec![
+            Exemplar::new("checker", "tiles", checkered.clone()),
+            Exemplar::new("flat", "tiles", flat),
+        ];
+        let (img, mask) = reference(&checkered, 128.0);
+        let run = |scale_pooling: ScalePooling| {
+            let params = MatchParams {
+                rectangles: 4,
+                scales: vec![128, 256, 512],
+                scale_pooling,
+                ..MatchParams::default()
+            };
+            let query = prepare_query(&img, &mask, &Builtin::new(), &params).unwrap();
+            let tiles = categories(&["tiles"]);
+            match_part(&query, &lib, &tiles, &Builtin::new(), &params, 3).unwrap()
+        };
+        let (sum, min) = (run(ScalePooling::Sum), run(ScalePooling::Min));
+        for (result, pooling) in [(&sum, ScalePooling::Sum), (&min, ScalePooling::Min)] {
+            for c in &result.candidates {
+                let expected = match pooling {
+                    ScalePooling::Sum => c.scale_losses.iter().sum::<f64>(),
+                    ScalePooling::Min => c.scale_losses.iter().copied().fold(f64::MAX, f64::min),
+                };
+                assert!((c.raw_loss - expected).abs() <= 1e-12, "{c:?}");
+            }
+        }
+        let ratio = |result: &PartMatch| {
+            let loss = |m: &str| {
+                result
+                    .candidates
+                    .iter()
+                    .find(|c| c.material == m)
+                    .unwrap()
+                    .loss
+            };
+            loss("checker") / loss("flat")
+        };
+        assert_eq!(min.best().unwrap().material, "checker", "{min:#?}");
+        assert!(
+            ratio(&min) < ratio(&sum),
+            "{} -> {}",
+            ratio(&sum),
+            ratio(&min)
+        );
     }
 
     #[test]

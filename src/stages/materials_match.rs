@@ -76,6 +76,8 @@ crate::stage_params! {
         pub largest_region: bool = true,
         /// Only the agent's first N categories compete (0: all it named, as in the paper); a cap bounds the cost when an agent lists every category.
         pub max_categories: usize = 0,
+        /// How a material's per-scale losses combine: `min` (each material judged at its best scale, the one reported) or `sum` (eq. 1 as printed, which favours plain materials: see `ScalePooling`).
+        pub scale_pooling: matching::ScalePooling = matching::ScalePooling::Min,
     }
 }
 
@@ -94,6 +96,7 @@ impl MaterialsMatchParams {
             colour_weight: self.colour_weight,
             feature_window: self.feature_window,
             largest_region: self.largest_region,
+            scale_pooling: self.scale_pooling,
         }
     }
 }
@@ -315,7 +318,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 7;
+    const VERSION: u32 = 8;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
