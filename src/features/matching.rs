@@ -841,11 +841,25 @@ pub fn material_loss(
             ((rw as f64 * f).round() as usize).max(1),
             ((rh as f64 * f).round() as usize).max(1),
         );
-        let native = (query.bbox.width as usize, query.bbox.height as usize);
-        // Eq. 1's distance of one window of the exemplar, brought to the crop.
-        let score = |window: Planar| -> Result<f64, MatchError> {
+        let mut sum = 0.0;
+        for _ in 0..params.rectangles {
+            // Inside the exemplar when the rectangle fits (the lit render is
+            // not stationary: its highlight and falloff would seam when wrapped);
+            // wrapped over the tileable texture when it does not.
+            let place = |len: usize, size: usize, rng: &mut Rng| {
+                if len <= size {
+                    rng.below((size - len + 1) as u64)
+                } else {
+                    rng.below(size as u64)
+                }
+            };
+            let x0 = place(rw, full.width, &mut rng) as f64;
+            let y0 = place(rh, full.height, &mut rng) as f64;
+            let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
+            let native = (query.bbox.width as usize, query.bbox.height as usize);
             let mut rect =
-                at_crop_resolution(&window, native, (ww, wh)).map_err(|_| MatchError::EmptyMask)?;
+                at_crop_resolution(&wrapped_window(level, lx, ly, lw, lh), native, (ww, wh))
+                    .map_err(|_| MatchError::EmptyMask)?;
             balance_like(
                 &mut rect,
                 &query.mask,
@@ -859,14 +873,14 @@ pub fn material_loss(
                 params.exposure_range,
             );
             let features = part_features(&rect, &query.mask, extractor, params)?;
-            let mut distance = masked_distance(
+            sum += masked_distance(
                 &query.features,
                 &features,
                 &query.layer_masks,
                 params.normalisation,
             )?;
             if params.colour_weight > 0.0 {
-                distance += params.colour_weight
+                sum += params.colour_weight
                     * masked_distance(
                         std::slice::from_ref(&query.colour),
                         &[local_colour(&rect, &query.mask)],
@@ -874,24 +888,6 @@ pub fn material_loss(
                         Normalisation::Plain,
                     )?;
             }
-            Ok(distance)
-        };
-        // Inside the exemplar when the rectangle fits (the lit render is not
-        // stationary: its highlight and falloff would seam when wrapped);
-        // wrapped over the tileable texture when it does not.
-        let place = |len: usize, size: usize, rng: &mut Rng| {
-            if len <= size {
-                rng.below((size - len + 1) as u64)
-            } else {
-                rng.below(size as u64)
-            }
-        };
-        let mut sum = 0.0;
-        for _ in 0..params.rectangles {
-            let x0 = place(rw, full.width, &mut rng) as f64;
-            let y0 = place(rh, full.height, &mut rng) as f64;
-            let (lx, ly) = ((x0 * f) as usize, (y0 * f) as usize);
-            sum += score(wrapped_window(level, lx, ly, lw, lh))?;
         }
         per_scale.push(sum / params.rectangles as f64);
     }
@@ -1456,16 +1452,33 @@ mod tests {
         }
     }
 
-    #[test]
-    fn feature_windows_keep_a_structured_texture_ahead_of_its_flat_mean() {
-        // Cells wider than the features' windows: at a random phase the
-        // checker differs from itself by its own spatial variance.
-        let checkered = checker(64, [0.8, 0.6, 0.4]);
+    /// A checker of `cell`-pixel cells and a library of it beside a flat
+    /// material of its mean colour, both `tiles`.
+    fn checker_against_flat(cell: usize) -> (Planar, Vec<Exemplar>) {
+        let checkered = checker(cell, [0.8, 0.6, 0.4]);
         let flat = Planar::from_fn(3, 256, 256, |c, _, _| [0.8, 0.6, 0.4][c] * 0.55);
         let lib = vec![
             Exemplar::new("checker", "tiles", checkered.clone()),
             Exemplar::new("flat", "tiles", flat),
         ];
+        (checkered, lib)
+    }
+
+    /// The weighted loss of `material` in a match.
+    fn loss_of(result: &PartMatch, material: &str) -> f64 {
+        result
+            .candidates
+            .iter()
+            .find(|c| c.material == material)
+            .unwrap()
+            .loss
+    }
+
+    #[test]
+    fn feature_windows_keep_a_structured_texture_ahead_of_its_flat_mean() {
+        // Cells wider than the features' windows: at a random phase the
+        // checker differs from itself by its own spatial variance.
+        let (checkered, lib) = checker_against_flat(64);
         let ratio = |window: usize| {
             let params = MatchParams {
                 rectangles: 4,
@@ -1477,15 +1490,7 @@ mod tests {
             let query = prepare_query(&img, &mask, &Builtin::new(), &params).unwrap();
             let tiles = categories(&["tiles"]);
             let result = match_part(&query, &lib, &tiles, &Builtin::new(), &params, 11).unwrap();
-            let loss = |m: &str| {
-                result
-                    .candidates
-                    .iter()
-                    .find(|c| c.material == m)
-                    .unwrap()
-                    .loss
-            };
-            loss("checker") / loss("flat")
+            loss_of(&result, "checker") / loss_of(&result, "flat")
         };
         let (without, with) = (ratio(0), ratio(4));
         assert!(with < 1.0 && with < without, "{without} -> {with}");
@@ -1496,12 +1501,7 @@ mod tests {
         // The part shows four checker cells across; rectangles at 2x and 4x
         // the scale show eight and sixteen, which disagree with it, while a
         // flat material of its mean colour looks the same at every scale.
-        let checkered = checker(32, [0.8, 0.6, 0.4]);
-        let flat = Planar::from_fn(3, 256, 256, |c, _, _| [0.8, 0.6, 0.4][c] * 0.55);
-        let lib = vec![
-            Exemplar::new("checker", "tiles", checkered.clone()),
-            Exemplar::new("flat", "tiles", flat),
-        ];
+        let (checkered, lib) = checker_against_flat(32);
         let (img, mask) = reference(&checkered, 128.0);
         let run = |scale_pooling: ScalePooling| {
             let params = MatchParams {
@@ -1524,17 +1524,7 @@ mod tests {
                 assert!((c.raw_loss - expected).abs() <= 1e-12, "{c:?}");
             }
         }
-        let ratio = |result: &PartMatch| {
-            let loss = |m: &str| {
-                result
-                    .candidates
-                    .iter()
-                    .find(|c| c.material == m)
-                    .unwrap()
-                    .loss
-            };
-            loss("checker") / loss("flat")
-        };
+        let ratio = |result: &PartMatch| loss_of(result, "checker") / loss_of(result, "flat");
         assert_eq!(min.best().unwrap().material, "checker", "{min:#?}");
         assert!(
             ratio(&min) < ratio(&sum),
