@@ -1,6 +1,6 @@
 //! Top-1/top-3 matching accuracy over the whole procedural library with an
 //! oracle agent (see `texpro_flow::features::eval`):
-//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --scale-pooling sum|min --weights vgg16.safetensors]`.
+//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --scale-pooling sum|min --moments-weight W --weights vgg16.safetensors]`.
 
 use std::time::Instant;
 use texpro_flow::features::eval::{AccuracyParams, library_accuracy};
@@ -31,6 +31,9 @@ fn main() -> anyhow::Result<()> {
             "min" => texpro_flow::features::matching::ScalePooling::Min,
             other => anyhow::bail!("--scale-pooling: `{other}` is neither `sum` nor `min`"),
         };
+    }
+    if let Some(w) = arg("--moments-weight") {
+        params.matching.moments_weight = w.parse()?;
     }
     params.dump = arg("--dump").map(Into::into);
     if let Some(c) = arg("--categories") {

@@ -14,6 +14,12 @@
 //! category in the agent's answer. The argmin is the part's initial material,
 //! and its best scale sets the initial texture scale.
 //!
+//! To the pixel-by-pixel distance of eq. 1 is added, by default, a distance
+//! of the two maps' statistics, each feature channel's mean and standard
+//! deviation over the part ([`MatchParams::moments_weight`]): a rectangle
+//! drawn at random shows the true material's pattern at another phase than
+//! the part, which the pixel term charges it for and a plain material escapes.
+//!
 //! A part in several pieces (four feet, the caps of a lamp's tubes) is
 //! compared on its largest piece, in that piece's box
 //! ([`MatchParams::largest_region`]): the box of all the pieces spans the
@@ -108,6 +114,25 @@ pub const DEFAULT_FEATURE_WINDOW: usize = 0;
 /// spot of DiffMat's light on glossy ones.
 pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
 
+/// Weight of the feature-statistics term added to eq. 1's pixel-by-pixel
+/// distance ([`MatchParams::moments_weight`]). Eq. 1 compares the crop with
+/// rectangles placed at random, so even the true material's rectangles
+/// differ from the part by the phase of its pattern: the expected squared
+/// difference of two views of one texture is twice its feature variance,
+/// while a plain material of the same mean colour pays the variance only once.
+/// Comparing, per layer and channel, the mean and standard deviation of the
+/// extractor's maps over the part ([`masked_moments_distance`]) does not
+/// depend on where the rectangle lies, and charges too busy and too plain
+/// materials alike. Measured on the synthetic Sweet Home 3D references
+/// (oracle agent, 29 parts per seed), top-1 / top-3 / category: on seeds
+/// 0-23, 61.4 / 87.9 / 87.8 with the pixel term alone, 62.4 / 87.8 / 87.4 at
+/// weight 1, 62.8 / 87.5 / 87.1 at weight 3, and 63.2 / 86.9 / 85.1 with the
+/// statistics alone (which lose the layout that tells a plain material from
+/// a patterned one of another category); on seeds 24-29, not looked at
+/// before the weight was chosen, 64.4 / 84.5 / 85.6 alone against 66.1 /
+/// 85.1 / 86.2 at weight 3.
+pub const DEFAULT_MOMENTS_WEIGHT: f64 = 3.0;
+
 /// How far, as a linear factor either way, each colour channel of a
 /// rectangle may be moved relative to its luminance towards the crop's
 /// balance ([`MatchParams::cast_range`]). The backdrop shows a reference's
@@ -170,6 +195,11 @@ pub struct MatchParams {
     pub largest_region: bool,
     /// How the per-scale losses make a material's loss (see [`ScalePooling`]).
     pub scale_pooling: ScalePooling,
+    /// Weight of the feature statistics (each channel's mean and standard
+    /// deviation over the part, before the feature window) added to the
+    /// pixel-by-pixel distance (0: eq. 1 alone). See
+    /// [`DEFAULT_MOMENTS_WEIGHT`].
+    pub moments_weight: f64,
 }
 
 /// How a material's per-scale losses are combined into its eq. 1 loss.
@@ -228,6 +258,7 @@ impl Default for MatchParams {
             feature_window: DEFAULT_FEATURE_WINDOW,
             largest_region: true,
             scale_pooling: ScalePooling::Min,
+            moments_weight: DEFAULT_MOMENTS_WEIGHT,
         }
     }
 }
@@ -393,8 +424,10 @@ pub struct Query {
     pub luminance: f64,
     /// Mean linear colour of C_ij under M'_ij.
     pub linear_colour: [f64; 3],
-    /// Features of M'_ij * C_ij.
+    /// Features of M'_ij * C_ij, over the feature window.
     pub features: Vec<Planar>,
+    /// The same before the feature window (what the moments compare).
+    pub raw_features: Vec<Planar>,
     /// The local mean colour of C_ij under M'_ij (see `local_colour`).
     pub colour: Planar,
 }
@@ -456,6 +489,11 @@ impl MatchParams {
         }
         if !(self.cast_range.is_finite() && self.cast_range >= 1.0) {
             return Err(MatchError::Params("`cast_range` must be at least 1".into()));
+        }
+        if !(self.moments_weight.is_finite() && self.moments_weight >= 0.0) {
+            return Err(MatchError::Params(
+                "`moments_weight` must be zero or more".into(),
+            ));
         }
         if !(self.exposure_range.is_finite() && self.exposure_range >= 1.0) {
             return Err(MatchError::Params(
@@ -526,7 +564,7 @@ pub fn prepare_query(
         .map_err(|_| MatchError::EmptyMask)?;
     let resize = |p: &Planar, w, h| p.resize(w, h).map_err(|_| MatchError::EmptyMask);
     let (crop, crop_mask) = (resize(&crop, ww, wh)?, resize(&crop_mask, ww, wh)?);
-    let features = part_features(&crop, &crop_mask, extractor, params)?;
+    let (raw_features, features) = part_features(&crop, &crop_mask, extractor, params)?;
     let layer_masks = features
         .iter()
         .map(|f| resize(&crop_mask, f.width, f.height))
@@ -538,6 +576,7 @@ pub fn prepare_query(
         linear_colour: masked_linear_mean(&crop, &crop_mask),
         colour: local_colour(&crop, &crop_mask),
         features,
+        raw_features,
         layer_masks,
         mask: crop_mask,
     })
@@ -568,31 +607,33 @@ fn largest_region(mask: &Mask) -> Option<(Mask, Rect)> {
     Some((only, region.bbox))
 }
 
-/// The features of `image` under `mask`, pooled as the params say.
+/// The features of `image` under `mask`: the extractor's maps, and the same
+/// averaged over the feature window (the two are one when it is off).
 fn part_features(
     image: &Planar,
     mask: &Planar,
     extractor: &dyn FeatureExtractor,
     params: &MatchParams,
-) -> Result<Vec<Planar>, MatchError> {
-    let features = if params.masked_pooling {
+) -> Result<(Vec<Planar>, Vec<Planar>), MatchError> {
+    let raw = if params.masked_pooling {
         extractor.masked_features(image, mask)?
     } else {
         extractor.features(&image.masked(mask).map_err(|_| MatchError::EmptyMask)?)?
     };
     if params.feature_window == 0 {
-        return Ok(features);
+        return Ok((raw.clone(), raw));
     }
-    features
-        .into_iter()
+    let windowed = raw
+        .iter()
         .map(|f| {
             let m = mask
                 .resize(f.width, f.height)
                 .map_err(|_| MatchError::EmptyMask)?;
             let radius = window_radius(params.feature_window, f.width, mask.width);
-            Ok(normalised_blur(&f, &m, radius))
+            Ok(normalised_blur(f, &m, radius))
         })
-        .collect()
+        .collect::<Result<_, MatchError>>()?;
+    Ok((raw, windowed))
 }
 
 /// A window radius of `radius` working pixels in a layer `layer_width`
@@ -781,6 +822,61 @@ pub fn masked_distance(
     Ok(total)
 }
 
+/// The distance of two images' feature statistics over the part: per layer,
+/// the squared differences of every channel's mean and standard deviation
+/// over the masked pixels (weighted by the mask), relative to the part's own
+/// mean squared feature on the layer (as [`Normalisation::Layer`] does);
+/// summed over layers. Unlike [`masked_distance`] it does not depend on
+/// where a pattern lies, only on how much of what the filters see there is.
+pub fn masked_moments_distance(
+    a: &[Planar],
+    b: &[Planar],
+    masks: &[Planar],
+) -> Result<f64, MatchError> {
+    if a.len() != b.len() || a.len() != masks.len() {
+        return Err(FeatureError::LayerMismatch.into());
+    }
+    let mut total = 0.0f64;
+    for ((fa, fb), m) in a.iter().zip(b).zip(masks) {
+        let p = fa.width * fa.height;
+        if (fa.channels, fa.width, fa.height) != (fb.channels, fb.width, fb.height)
+            || (m.width, m.height) != (fa.width, fa.height)
+        {
+            return Err(FeatureError::LayerMismatch.into());
+        }
+        let weights = &m.data[..p];
+        let weight: f64 = weights.iter().map(|&w| f64::from(w.max(0.0))).sum();
+        if weight <= 0.0 {
+            continue;
+        }
+        // (mean, standard deviation, mean square) of one channel over the part.
+        let moments = |f: &Planar, c: usize| {
+            let values = &f.data[c * p..(c + 1) * p];
+            let (mut sum, mut squares) = (0.0f64, 0.0f64);
+            for (&v, &w) in values.iter().zip(weights) {
+                if w > 0.0 {
+                    let (v, w) = (f64::from(v), f64::from(w));
+                    sum += w * v;
+                    squares += w * v * v;
+                }
+            }
+            let (mean, square) = (sum / weight, squares / weight);
+            (mean, (square - mean * mean).max(0.0).sqrt(), square)
+        };
+        let (mut layer, mut energy) = (0.0f64, 0.0f64);
+        for c in 0..fa.channels {
+            let (mean_a, sd_a, square_a) = moments(fa, c);
+            let (mean_b, sd_b, _) = moments(fb, c);
+            layer += (mean_a - mean_b).powi(2) + (sd_a - sd_b).powi(2);
+            energy += square_a;
+        }
+        if energy > 0.0 {
+            total += layer / energy;
+        }
+    }
+    Ok(total)
+}
+
 /// A `width x height` window of a tileable image starting at `(x0, y0)`,
 /// wrapping around the edges.
 fn wrapped_window(image: &Planar, x0: usize, y0: usize, width: usize, height: usize) -> Planar {
@@ -872,13 +968,17 @@ pub fn material_loss(
                 query.luminance,
                 params.exposure_range,
             );
-            let features = part_features(&rect, &query.mask, extractor, params)?;
+            let (raw, features) = part_features(&rect, &query.mask, extractor, params)?;
             sum += masked_distance(
                 &query.features,
                 &features,
                 &query.layer_masks,
                 params.normalisation,
             )?;
+            if params.moments_weight > 0.0 {
+                sum += params.moments_weight
+                    * masked_moments_distance(&query.raw_features, &raw, &query.layer_masks)?;
+            }
             if params.colour_weight > 0.0 {
                 sum += params.colour_weight
                     * masked_distance(
@@ -1494,6 +1594,75 @@ mod tests {
         };
         let (without, with) = (ratio(0), ratio(4));
         assert!(with < 1.0 && with < without, "{without} -> {with}");
+    }
+
+    #[test]
+    fn feature_moments_do_not_depend_on_where_the_pattern_lies() {
+        let extractor = Builtin::unpooled();
+        let tint = [0.8, 0.3, 0.3];
+        let texture = stripes(16.0, 0.0, tint);
+        let window = |x| {
+            texture
+                .crop(Rect {
+                    x,
+                    y: 0,
+                    width: 64,
+                    height: 64,
+                })
+                .unwrap()
+        };
+        let flat = Planar::from_fn(3, 64, 64, |c, _, _| tint[c] * 0.5);
+        let part = extractor.features(&window(0)).unwrap();
+        // Half a period along: the same texture at the opposite phase.
+        let shifted = extractor.features(&window(8)).unwrap();
+        let plain = extractor.features(&flat).unwrap();
+        let ones: Vec<Planar> = part
+            .iter()
+            .map(|f| Planar::from_fn(1, f.width, f.height, |_, _, _| 1.0))
+            .collect();
+        let pixel = |b: &[Planar]| masked_distance(&part, b, &ones, Normalisation::Layer).unwrap();
+        let moments = |b: &[Planar]| masked_moments_distance(&part, b, &ones).unwrap();
+        // Pixel by pixel, the texture at another phase is further from the
+        // part than a flat material of its mean colour; its statistics are not.
+        assert!(
+            pixel(&shifted) > pixel(&plain),
+            "{} {}",
+            pixel(&shifted),
+            pixel(&plain)
+        );
+        assert!(
+            moments(&shifted) < 0.2 * moments(&plain),
+            "{} {}",
+            moments(&shifted),
+            moments(&plain)
+        );
+        assert!(masked_moments_distance(&part, &part, &ones).unwrap() < 1e-12);
+        assert!(masked_moments_distance(&part, &plain, &ones[..2]).is_err());
+    }
+
+    #[test]
+    fn feature_moments_keep_a_coarse_pattern_ahead_of_its_flat_mean() {
+        let (checkered, lib) = checker_against_flat(64);
+        let ratio = |moments_weight: f64| {
+            let params = MatchParams {
+                rectangles: 4,
+                scales: vec![256],
+                moments_weight,
+                ..MatchParams::default()
+            };
+            let (img, mask) = reference(&checkered, 256.0);
+            let query = prepare_query(&img, &mask, &Builtin::unpooled(), &params).unwrap();
+            let tiles = categories(&["tiles"]);
+            let result =
+                match_part(&query, &lib, &tiles, &Builtin::unpooled(), &params, 11).unwrap();
+            loss_of(&result, "checker") / loss_of(&result, "flat")
+        };
+        // Cells wider than the feature window: on eq. 1's pixel term alone
+        // the flat material wins; the statistics put the checker ahead.
+        let (none, some, default) = (ratio(0.0), ratio(1.0), ratio(DEFAULT_MOMENTS_WEIGHT));
+        assert!(none > 1.0, "{none}");
+        assert!(default < some && some < none, "{none} {some} {default}");
+        assert!(default < 1.0, "{default}");
     }
 
     #[test]

@@ -78,6 +78,8 @@ crate::stage_params! {
         pub max_categories: usize = 0,
         /// How a material's per-scale losses combine: `min` (each material judged at its best scale, the one reported) or `sum` (eq. 1 as printed, which favours plain materials: see `ScalePooling`).
         pub scale_pooling: matching::ScalePooling = matching::ScalePooling::Min,
+        /// Weight of the feature statistics (every channel's mean and standard deviation over the part) added to eq. 1's pixel-by-pixel distance, which charges a patterned material for the phase of its random rectangles (0: eq. 1 alone; see `DEFAULT_MOMENTS_WEIGHT`).
+        pub moments_weight: f64 = matching::DEFAULT_MOMENTS_WEIGHT,
     }
 }
 
@@ -97,6 +99,7 @@ impl MaterialsMatchParams {
             feature_window: self.feature_window,
             largest_region: self.largest_region,
             scale_pooling: self.scale_pooling,
+            moments_weight: self.moments_weight,
         }
     }
 }
@@ -318,7 +321,7 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 8;
+    const VERSION: u32 = 9;
     const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features, weighted by alpha^(rank-1) (alpha = 5/3).";
     const SCOPE: Scope = Scope::Item;
 
