@@ -126,11 +126,14 @@ pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
 /// materials alike. Measured on the synthetic Sweet Home 3D references
 /// (oracle agent, 29 parts per seed), top-1 / top-3 / category: on seeds
 /// 0-23, 61.4 / 87.9 / 87.8 with the pixel term alone, 62.4 / 87.8 / 87.4 at
-/// weight 1, 62.8 / 87.5 / 87.1 at weight 3, and 63.2 / 86.9 / 85.1 with the
+/// weight 1, 62.8 / 87.5 / 87.1 at weight 3, and 63.3 / 86.9 / 85.1 with the
 /// statistics alone (which lose the layout that tells a plain material from
-/// a patterned one of another category); on seeds 24-29, not looked at
-/// before the weight was chosen, 64.4 / 84.5 / 85.6 alone against 66.1 /
-/// 85.1 / 86.2 at weight 3.
+/// a patterned one of another category); on seeds 24-35, not looked at
+/// before the weight was chosen, 63.8 / 84.5 / 86.5 alone against 64.4 /
+/// 84.8 / 86.5 at weight 3 (seeds 24-29: 64.4 / 84.5 against 66.1 / 85.1;
+/// seeds 30-35: 63.2 / 84.5 against 62.6 / 84.5). On the library benchmark
+/// (`examples/match_accuracy.rs`, 81 cases, pooled built-in features):
+/// 69.1 / 93.8 / 95.1 alone, 72.8 / 91.4 / 92.6 at weight 3.
 pub const DEFAULT_MOMENTS_WEIGHT: f64 = 3.0;
 
 /// How far, as a linear factor either way, each colour channel of a
