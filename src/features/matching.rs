@@ -768,6 +768,32 @@ fn expose_like(rect: &mut Planar, mask: &Planar, target: f64, range: f64) {
         .for_each(|v| *v = srgb_encode(srgb_decode(*v) * gain));
 }
 
+/// The layers of two feature stacks with the part's mask on each, an error
+/// unless the stacks have as many layers as there are masks and every layer
+/// agrees in shape with its counterpart and its mask.
+fn paired_layers<'a>(
+    a: &'a [Planar],
+    b: &'a [Planar],
+    masks: &'a [Planar],
+) -> Result<Vec<(&'a Planar, &'a Planar, &'a Planar)>, MatchError> {
+    if a.len() != b.len() || a.len() != masks.len() {
+        return Err(FeatureError::LayerMismatch.into());
+    }
+    a.iter()
+        .zip(b)
+        .zip(masks)
+        .map(|((fa, fb), m)| {
+            if (fa.channels, fa.width, fa.height) != (fb.channels, fb.width, fb.height)
+                || (m.width, m.height) != (fa.width, fa.height)
+            {
+                Err(FeatureError::LayerMismatch.into())
+            } else {
+                Ok((fa, fb, m))
+            }
+        })
+        .collect()
+}
+
 /// Eq. 1's distance restricted to the part: per layer, the squared
 /// difference of the normalised feature maps (see [`Normalisation`]) averaged
 /// over the layer's pixels weighted by the part's mask there; summed over
@@ -779,17 +805,9 @@ pub fn masked_distance(
     masks: &[Planar],
     normalisation: Normalisation,
 ) -> Result<f64, MatchError> {
-    if a.len() != b.len() || a.len() != masks.len() {
-        return Err(FeatureError::LayerMismatch.into());
-    }
     let mut total = 0.0f64;
-    for ((fa, fb), m) in a.iter().zip(b).zip(masks) {
+    for (fa, fb, m) in paired_layers(a, b, masks)? {
         let p = fa.width * fa.height;
-        if (fa.channels, fa.width, fa.height) != (fb.channels, fb.width, fb.height)
-            || (m.width, m.height) != (fa.width, fa.height)
-        {
-            return Err(FeatureError::LayerMismatch.into());
-        }
         let norm = |f: &Planar, i: usize| match normalisation {
             Normalisation::Pixel => {
                 (0..f.channels)
@@ -836,17 +854,9 @@ pub fn masked_moments_distance(
     b: &[Planar],
     masks: &[Planar],
 ) -> Result<f64, MatchError> {
-    if a.len() != b.len() || a.len() != masks.len() {
-        return Err(FeatureError::LayerMismatch.into());
-    }
     let mut total = 0.0f64;
-    for ((fa, fb), m) in a.iter().zip(b).zip(masks) {
+    for (fa, fb, m) in paired_layers(a, b, masks)? {
         let p = fa.width * fa.height;
-        if (fa.channels, fa.width, fa.height) != (fb.channels, fb.width, fb.height)
-            || (m.width, m.height) != (fa.width, fa.height)
-        {
-            return Err(FeatureError::LayerMismatch.into());
-        }
         let weights = &m.data[..p];
         let weight: f64 = weights.iter().map(|&w| f64::from(w.max(0.0))).sum();
         if weight <= 0.0 {
@@ -1587,6 +1597,8 @@ mod tests {
                 rectangles: 4,
                 scales: vec![256],
                 feature_window: window,
+                // The windows alone, without the statistics that also favour the checker.
+                moments_weight: 0.0,
                 ..MatchParams::default()
             };
             let (img, mask) = reference(&checkered, 256.0);
@@ -1680,6 +1692,8 @@ mod tests {
                 rectangles: 4,
                 scales: vec![128, 256, 512],
                 scale_pooling,
+                // The pooling alone, without the statistics that also favour the checker.
+                moments_weight: 0.0,
                 ..MatchParams::default()
             };
             let query = prepare_query(&img, &mask, &Builtin::new(), &params).unwrap();
