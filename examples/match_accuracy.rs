@@ -1,6 +1,6 @@
 //! Top-1/top-3 matching accuracy over the whole procedural library with an
 //! oracle agent (see `texpro_flow::features::eval`):
-//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --scale-pooling sum|min --moments-weight W --weights vgg16.safetensors]`.
+//! `cargo run --release --example match_accuracy [-- --rectangles K --size N --scale-pooling sum|min --moments-weight W --rank-pixels N --weights vgg16.safetensors]`.
 
 use std::time::Instant;
 use texpro_flow::features::eval::{AccuracyParams, library_accuracy};
@@ -34,6 +34,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(w) = arg("--moments-weight") {
         params.matching.moments_weight = w.parse()?;
+    }
+    if let Some(n) = arg("--rank-pixels") {
+        params.matching.rank_pixels = n.parse()?;
     }
     params.dump = arg("--dump").map(Into::into);
     if let Some(c) = arg("--categories") {

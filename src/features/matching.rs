@@ -136,6 +136,13 @@ pub const UNPOOLED_FEATURE_WINDOW: usize = 8;
 /// 69.1 / 93.8 / 95.1 alone, 72.8 / 91.4 / 92.6 at weight 3.
 pub const DEFAULT_MOMENTS_WEIGHT: f64 = 3.0;
 
+/// Below this many reference pixels in the compared region, the category
+/// rank weighs more ([`MatchParams::rank_pixels`]). A region of a few dozen
+/// pixels shows a mean colour and hardly any texture, and its features see
+/// mostly the neighbours around it; eq. 1's fixed alpha^(rank - 1) then lets a
+/// material of the agent's second category win on colour alone.
+pub const DEFAULT_RANK_PIXELS: usize = 0;
+
 /// How far, as a linear factor either way, each colour channel of a
 /// rectangle may be moved relative to its luminance towards the crop's
 /// balance ([`MatchParams::cast_range`]). The backdrop shows a reference's
@@ -203,6 +210,11 @@ pub struct MatchParams {
     /// pixel-by-pixel distance (0: eq. 1 alone). See
     /// [`DEFAULT_MOMENTS_WEIGHT`].
     pub moments_weight: f64,
+    /// Regions of fewer reference pixels than this weigh the category rank
+    /// more: the exponent of alpha^(rank - 1) is multiplied by this count
+    /// over the region's (0, or a region at least this large: eq. 1's
+    /// weight). See [`DEFAULT_RANK_PIXELS`].
+    pub rank_pixels: usize,
 }
 
 /// How a material's per-scale losses are combined into its eq. 1 loss.
@@ -262,6 +274,7 @@ impl Default for MatchParams {
             largest_region: true,
             scale_pooling: ScalePooling::Min,
             moments_weight: DEFAULT_MOMENTS_WEIGHT,
+            rank_pixels: DEFAULT_RANK_PIXELS,
         }
     }
 }
@@ -433,6 +446,8 @@ pub struct Query {
     pub raw_features: Vec<Planar>,
     /// The local mean colour of C_ij under M'_ij (see `local_colour`).
     pub colour: Planar,
+    /// The compared region's pixels in the reference (before resampling).
+    pub pixels: usize,
 }
 
 /// One material's score.
@@ -549,6 +564,7 @@ pub fn prepare_query(
         Some((m, b)) => (m, *b),
         None => (mask, part_box),
     };
+    let pixels = mask.pixels().filter(|p| p.0[0] > 0).count();
     let span = f64::from(part_box.width.max(part_box.height))
         / f64::from(bbox.width.max(bbox.height).max(1));
     let (ww, wh) = work_dims(bbox, params.work_size);
@@ -582,6 +598,7 @@ pub fn prepare_query(
         raw_features,
         layer_masks,
         mask: crop_mask,
+        pixels,
     })
 }
 
@@ -1011,6 +1028,14 @@ pub fn material_loss(
     Ok((total, per_scale))
 }
 
+/// The factor on the exponent of eq. 1's alpha^(rank - 1) for a region of
+/// `pixels` reference pixels: 1 from `rank_pixels` up (and when it is 0),
+/// `rank_pixels / pixels` below, so that the agent's ranking counts the more,
+/// the less of the texture the region shows.
+fn rank_exponent(pixels: usize, rank_pixels: usize) -> f64 {
+    (rank_pixels as f64 / pixels.max(1) as f64).max(1.0)
+}
+
 /// Matches a part against the exemplars of the ranked categories (most likely
 /// first); materials of other categories are not considered. `seed` fixes the
 /// rectangles (each material draws its own from it).
@@ -1034,6 +1059,7 @@ pub fn match_part(
     if pool.is_empty() {
         return Err(MatchError::NoCandidates(ranked_categories.to_vec()));
     }
+    let rank_exponent = rank_exponent(query.pixels, params.rank_pixels);
     let mut candidates = pool
         .par_iter()
         .map(|&(e, rank)| {
@@ -1049,7 +1075,7 @@ pub fn match_part(
                 category: e.category.clone(),
                 rank,
                 raw_loss,
-                loss: params.alpha.powi(rank as i32 - 1) * raw_loss,
+                loss: params.alpha.powf(rank_exponent * (rank - 1) as f64) * raw_loss,
                 best_scale: params.scales[best] * e.tiles,
                 scale_losses,
             })
@@ -1358,6 +1384,58 @@ mod tests {
             prepare_query(&img, &empty, &builtin, &params),
             Err(MatchError::EmptyMask)
         ));
+    }
+
+    /// A 200x160 grey reference with a flat `side`-pixel square of `rgb`.
+    fn flat_square(side: u32, rgb: [f32; 3]) -> (RgbImage, Mask) {
+        let inside = |x: u32, y: u32| (90..90 + side).contains(&x) && (70..70 + side).contains(&y);
+        let mask = Mask::from_fn(200, 160, |x, y| {
+            image::Luma([if inside(x, y) { 255 } else { 0 }])
+        });
+        let img = Planar::from_fn(3, 200, 160, |c, x, y| {
+            if inside(x as u32, y as u32) {
+                rgb[c]
+            } else {
+                0.5
+            }
+        });
+        (img.to_rgb(), mask)
+    }
+
+    #[test]
+    fn a_small_region_follows_the_agents_first_category() {
+        // A flat patch near the fabric's mean colour, the agent putting tiles
+        // first: on colour alone the fabric wins at eq. 1's weight, however
+        // large the patch; with `rank_pixels`, a patch of fewer pixels gives
+        // the ranking the last word, and a larger one is judged as before.
+        let builtin = Builtin::new();
+        let lib = library();
+        let ranked = categories(&["tiles", "fabric"]);
+        let winner = |side: u32, rank_pixels: usize| {
+            let params = MatchParams {
+                rectangles: 1,
+                scales: vec![256],
+                rank_pixels,
+                ..MatchParams::default()
+            };
+            let (img, mask) = flat_square(side, [0.41, 0.184, 0.179]);
+            let query = prepare_query(&img, &mask, &builtin, &params).unwrap();
+            assert_eq!(query.pixels, (side * side) as usize);
+            let result = match_part(&query, &lib, &ranked, &builtin, &params, 5).unwrap();
+            let exponent = rank_exponent(query.pixels, rank_pixels);
+            for c in &result.candidates {
+                let weight = DEFAULT_ALPHA.powf(exponent * (c.rank - 1) as f64);
+                assert!((c.loss - weight * c.raw_loss).abs() <= 1e-9 * c.loss.abs());
+            }
+            result.best().unwrap().category.clone()
+        };
+        assert_eq!(winner(8, 0), "fabric");
+        assert_eq!(winner(40, 0), "fabric");
+        assert_eq!(winner(8, 1000), "tiles");
+        assert_eq!(winner(40, 1000), "fabric");
+        assert_eq!(rank_exponent(64, 1000), 1000.0 / 64.0);
+        assert_eq!(rank_exponent(1600, 1000), 1.0);
+        assert_eq!(rank_exponent(0, 0), 1.0);
     }
 
     #[test]

@@ -80,6 +80,8 @@ crate::stage_params! {
         pub scale_pooling: matching::ScalePooling = matching::ScalePooling::Min,
         /// Weight of the feature statistics (every channel's mean and standard deviation over the part) added to eq. 1's pixel-by-pixel distance, which charges a patterned material for the phase of its random rectangles (0: eq. 1 alone; see `DEFAULT_MOMENTS_WEIGHT`).
         pub moments_weight: f64 = matching::DEFAULT_MOMENTS_WEIGHT,
+        /// Regions of fewer reference pixels than this weigh the agent's category ranking more: alpha^(rank - 1)'s exponent grows as this count over the region's (0: eq. 1's weight for every part; see `DEFAULT_RANK_PIXELS`).
+        pub rank_pixels: usize = matching::DEFAULT_RANK_PIXELS,
     }
 }
 
@@ -100,6 +102,7 @@ impl MaterialsMatchParams {
             largest_region: self.largest_region,
             scale_pooling: self.scale_pooling,
             moments_weight: self.moments_weight,
+            rank_pixels: self.rank_pixels,
         }
     }
 }
