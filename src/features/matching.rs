@@ -20,6 +20,12 @@
 //! drawn at random shows the true material's pattern at another phase than
 //! the part, which the pixel term charges it for and a plain material escapes.
 //!
+//! A small region trusts the agent more ([`MatchParams::rank_pixels`]): below
+//! [`DEFAULT_RANK_PIXELS`] reference pixels, the exponent of alpha^(rank - 1)
+//! grows as that count over the region's, since a region of a few dozen
+//! pixels shows its mean colour and little texture, and its features see
+//! mostly its neighbours.
+//!
 //! A part in several pieces (four feet, the caps of a lamp's tubes) is
 //! compared on its largest piece, in that piece's box
 //! ([`MatchParams::largest_region`]): the box of all the pieces spans the
@@ -140,8 +146,22 @@ pub const DEFAULT_MOMENTS_WEIGHT: f64 = 3.0;
 /// rank weighs more ([`MatchParams::rank_pixels`]). A region of a few dozen
 /// pixels shows a mean colour and hardly any texture, and its features see
 /// mostly the neighbours around it; eq. 1's fixed alpha^(rank - 1) then lets a
-/// material of the agent's second category win on colour alone.
-pub const DEFAULT_RANK_PIXELS: usize = 0;
+/// material of the agent's second category win on colour alone (the feet of
+/// the Sweet Home 3D desk took the beige of the panels around them). 500
+/// pixels is about 22 x 22. Measured on the synthetic Sweet Home 3D
+/// references with the oracle agent (29 parts per seed), top-1 / top-3 /
+/// category against eq. 1's weight (0): on seeds 0-23, 62.8 / 87.5 / 87.1 at
+/// 0, 63.9 / 91.8 / 93.1 at 250, 64.8 / 92.5 / 94.4 at 500, 65.1 / 93.0 /
+/// 95.3 at 1000; on seeds 36-47, not looked at before the value was chosen,
+/// 63.2 / 85.1 / 87.4 at 0 against 65.2 / 91.1 / 94.3 at 500. The oracle's
+/// first category is always right, so on these figures more trust in the
+/// agent is always better; 500 is chosen on what a region that small can
+/// show, not on that trend. With the heuristic mock agent, whose categories
+/// are mostly wrong, it costs next to nothing on seeds 36-47: 14.7 / 25.6 /
+/// 19.5 at 0 against 14.7 / 25.3 / 19.5 at 500. The library benchmark
+/// (`examples/match_accuracy.rs`), whose regions are all larger, is
+/// unchanged: 72.8 / 91.4 / 92.6 at both.
+pub const DEFAULT_RANK_PIXELS: usize = 500;
 
 /// How far, as a linear factor either way, each colour channel of a
 /// rectangle may be moved relative to its luminance towards the crop's

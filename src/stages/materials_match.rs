@@ -324,8 +324,8 @@ impl StageKind for MaterialsMatch {
     type Params = MaterialsMatchParams;
 
     const KIND: &'static str = "materials.match";
-    const VERSION: u32 = 9;
-    const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features (pixel by pixel, plus each feature channel's mean and standard deviation over the part), weighted by alpha^(rank-1) (alpha = 5/3).";
+    const VERSION: u32 = 10;
+    const DOC: &'static str = "Picks each part's initial procedural material and texture scale by multi-scale weighted feature matching (section 3.4, eq. 1): K random rectangles per scale (128/256/512) on the rendered exemplars of the agent's categories, masked by the part's cropped mask, compared with the reference crop on normalised CNN features (pixel by pixel, plus each feature channel's mean and standard deviation over the part), weighted by alpha^(rank-1) (alpha = 5/3), the exponent growing for regions of fewer than `rank_pixels` pixels.";
     const SCOPE: Scope = Scope::Item;
 
     fn inputs(_params: &MaterialsMatchParams) -> Option<Vec<Port>> {
