@@ -62,7 +62,7 @@
 use super::net::normalised_blur;
 use super::{FeatureError, FeatureExtractor};
 use crate::geometry::render::{srgb_decode, srgb_encode};
-use crate::imaging::{Mask, Planar, Rect, bounding_box, connected_components};
+use crate::imaging::{Mask, Planar, Rect, bounding_box, connected_components, count_set};
 use crate::render::exemplar::ExemplarLight;
 use crate::util::{Rng, derive_seed};
 use image::RgbImage;
@@ -584,7 +584,7 @@ pub fn prepare_query(
         Some((m, b)) => (m, *b),
         None => (mask, part_box),
     };
-    let pixels = mask.pixels().filter(|p| p.0[0] > 0).count();
+    let pixels = count_set(mask) as usize;
     let span = f64::from(part_box.width.max(part_box.height))
         / f64::from(bbox.width.max(bbox.height).max(1));
     let (ww, wh) = work_dims(bbox, params.work_size);
