@@ -14,7 +14,11 @@
 //!   recorded it in `fitted.json`;
 //! - `relit_psnr`: the hidden and the fitted materials rendered by
 //!   [`crate::render::relight`] under lighting and from views the fit never
-//!   saw ([`relit_psnr`]), compared over the part's pixels.
+//!   saw ([`relit_psnrs`]), compared over the part's pixels;
+//! - `start_relit_psnr`: the same for the unfitted start (the matched
+//!   library material at its defaults and at the matched UV scale, which
+//!   `fitted.json` records), the baseline the fit must improve on, rendered
+//!   in the same pass; `relit_gain` is `relit_psnr - start_relit_psnr`.
 //!
 //! A column that cannot be computed (no ground truth because the references
 //! came from a real diffusion service, no optimize stage, a stage that has not
@@ -40,8 +44,8 @@ use crate::render::relight::{self, PartMaterial, RenderOptions, Scene};
 use crate::services::synthetic::{GroundTruth, PartTruth};
 use crate::workflow::Workflow;
 
-/// The CSV header; the first seven columns are the ones the issue asks for.
-pub const CSV_HEADER: &str = "item,part,category_top1,category_top3,material_top1,fit_psnr,relit_psnr,true_category,agent_categories,true_material,matched_material";
+/// The CSV header: the scores first, then what they were computed from.
+pub const CSV_HEADER: &str = "item,part,category_top1,category_top3,material_top1,fit_psnr,relit_psnr,start_relit_psnr,relit_gain,true_category,agent_categories,true_material,matched_material";
 
 /// Azimuths (degrees, 0 = front) of the held-out views: between the 45-degree
 /// steps of `views.select`'s candidate grid, so no evaluated view is one the
@@ -100,6 +104,8 @@ pub struct PartRow {
     pub material_top1: Option<bool>,
     pub fit_psnr: Option<f64>,
     pub relit_psnr: Option<f64>,
+    /// Relit PSNR of the unfitted start (see the module docs).
+    pub start_relit_psnr: Option<f64>,
     pub true_category: Option<String>,
     /// The agent's ranked categories, most likely first.
     pub agent_categories: Vec<String>,
@@ -124,6 +130,20 @@ pub struct Means {
     pub material_top1: Option<f64>,
     pub fit_psnr: Option<f64>,
     pub relit_psnr: Option<f64>,
+    pub start_relit_psnr: Option<f64>,
+    /// Mean of [`PartRow::relit_gain`] over the parts that have one.
+    pub relit_gain: Option<f64>,
+}
+
+impl PartRow {
+    /// What the fit gained over its start under held-out light (dB); `None`
+    /// unless both are finite.
+    pub fn relit_gain(&self) -> Option<f64> {
+        match (self.relit_psnr, self.start_relit_psnr) {
+            (Some(a), Some(b)) if a.is_finite() && b.is_finite() => Some(a - b),
+            _ => None,
+        }
+    }
 }
 
 fn mean(values: impl Iterator<Item = Option<f64>>) -> Option<f64> {
@@ -147,6 +167,8 @@ impl EvalTable {
             material_top1: rate(|r| r.material_top1),
             fit_psnr: mean(self.rows.iter().map(|r| r.fit_psnr)),
             relit_psnr: mean(self.rows.iter().map(|r| r.relit_psnr)),
+            start_relit_psnr: mean(self.rows.iter().map(|r| r.start_relit_psnr)),
+            relit_gain: mean(self.rows.iter().map(PartRow::relit_gain)),
         }
     }
 
@@ -323,14 +345,25 @@ pub fn evaluate(workflow: &Workflow, relit: &RelitOptions) -> Result<EvalTable, 
             }
         };
         let relit = match (&truth, &fitted) {
-            (Some(truth), Some(fitted)) => outputs
-                .path(load, "mesh")
-                .and_then(|p| {
-                    crate::geometry::meshfile::read_mesh_file(&p).map_err(|e| e.to_string())
-                })
-                .and_then(|mesh| item_relit_psnr(&mesh, truth, fitted, &library, relit))
-                .map_err(|why| table.note(&item.id, format!("no relit_psnr: {why}")))
-                .ok(),
+            (Some(truth), Some(fitted)) => {
+                let mut notes = Vec::new();
+                let scored = outputs
+                    .path(load, "mesh")
+                    .and_then(|p| {
+                        crate::geometry::meshfile::read_mesh_file(&p).map_err(|e| e.to_string())
+                    })
+                    .and_then(|mesh| {
+                        item_relit_psnr(&mesh, truth, fitted, &library, relit, &mut |n| {
+                            notes.push(n)
+                        })
+                    });
+                for why in notes {
+                    table.note(&item.id, why);
+                }
+                scored
+                    .map_err(|why| table.note(&item.id, format!("no relit_psnr: {why}")))
+                    .ok()
+            }
             _ => None,
         };
         for name in names {
@@ -367,7 +400,14 @@ pub fn evaluate(workflow: &Workflow, relit: &RelitOptions) -> Result<EvalTable, 
                     .map(|h| ranked.iter().take(3).any(|c| *c == h.category)),
                 material_top1: hidden.zip(matched.as_ref()).map(|(h, m)| *m == h.material),
                 fit_psnr: fit.and_then(|f| f.fit_psnr).map(f64::from),
-                relit_psnr: relit.as_ref().and_then(|r| r.get(&name).copied().flatten()),
+                relit_psnr: relit
+                    .as_ref()
+                    .and_then(|r| r.get(&name))
+                    .and_then(|p| p.fitted),
+                start_relit_psnr: relit
+                    .as_ref()
+                    .and_then(|r| r.get(&name))
+                    .and_then(|p| p.start),
                 true_category: hidden.map(|h| h.category.clone()),
                 agent_categories: ranked,
                 true_material: hidden.map(|h| h.material.clone()),
@@ -407,15 +447,26 @@ fn hidden_material(
     Ok(PartMaterial::from_graph(&graph, uv_scale, map_size))
 }
 
-/// One item's relit PSNR per part name (`None` for a part not seen from the
-/// held-out views).
+/// A part's relit PSNRs: fitted and unfitted start (`None` for a part no
+/// held-out view sees, or a start the fit did not record).
+#[derive(Debug, Clone, Copy, Default)]
+struct RelitPart {
+    fitted: Option<f64>,
+    start: Option<f64>,
+}
+
+/// One item's relit PSNRs per part name. The start of every part is its fitted
+/// part's library material at the library's defaults and its recorded
+/// `start_uv_scale`; when any part lacks one (a fit by an older stage
+/// version), no start is scored for the item and a note says so.
 fn item_relit_psnr(
     mesh: &Mesh,
     truth: &GroundTruth,
     fitted: &FittedModel,
     library: &Library,
     options: &RelitOptions,
-) -> Result<BTreeMap<String, Option<f64>>, String> {
+    note: &mut dyn FnMut(String),
+) -> Result<BTreeMap<String, RelitPart>, String> {
     let hidden = mesh
         .parts
         .iter()
@@ -428,34 +479,84 @@ fn item_relit_psnr(
             hidden_material(t, library, options.map_size)
         })
         .collect::<Result<Vec<_>, _>>()?;
-    let fitted = fitted
-        .for_mesh(mesh)
-        .map_err(|e| e.to_string())?
-        .into_iter()
-        .map(|p| PartMaterial::from_graph(&p.graph, p.uv_scale, options.map_size))
-        .collect();
-    let psnr = relit_psnr(mesh, hidden, fitted, options)?;
+    let fitted_parts = fitted.for_mesh(mesh).map_err(|e| e.to_string())?;
+    let mut sets = vec![
+        fitted_parts
+            .iter()
+            .map(|p| PartMaterial::from_graph(&p.graph, p.uv_scale, options.map_size))
+            .collect(),
+    ];
+    match start_materials(&fitted_parts, library, options.map_size) {
+        Ok(start) => sets.push(start),
+        Err(why) => note(format!("no start_relit_psnr: {why}")),
+    }
+    let psnr = relit_psnrs(mesh, hidden, sets, options)?;
     Ok(mesh
         .parts
         .iter()
-        .map(|p| p.name.clone())
-        .zip(psnr)
+        .enumerate()
+        .map(|(k, p)| {
+            let part = RelitPart {
+                fitted: psnr[0][k],
+                start: psnr.get(1).and_then(|s| s[k]),
+            };
+            (p.name.clone(), part)
+        })
         .collect())
 }
 
-/// Masked PSNR per part between two material sets on `mesh`, both rendered
-/// with [`relight::render`] from [`HELD_OUT_AZIMUTHS`] at
-/// [`HELD_OUT_ELEVATION`] under the relighting preview's held-out lightings
-/// (`options.environment` alone, then the north-east and south-east point
-/// lights over it), every ray through its pixel's centre. Squared errors of display values are pooled over every
-/// view and lighting before the PSNR (peak 1) is taken; a part no view sees
-/// gets `None`.
+/// The unfitted start of every part: its library material at the defaults,
+/// at the UV scale the fit started from.
+fn start_materials(
+    parts: &[&crate::export::fitted::FittedPart],
+    library: &Library,
+    map_size: usize,
+) -> Result<Vec<PartMaterial>, String> {
+    parts
+        .iter()
+        .map(|p| {
+            let scale = p.start_uv_scale.ok_or_else(|| {
+                format!(
+                    "part `{}` has no `start_uv_scale` in fitted.json (fitted by an older `materials.optimize`)",
+                    p.name
+                )
+            })?;
+            let entry = library.get(&p.material).ok_or_else(|| {
+                format!(
+                    "part `{}` started from `{}`, which is not in the library",
+                    p.name, p.material
+                )
+            })?;
+            Ok(PartMaterial::from_graph(&entry.graph, scale, map_size))
+        })
+        .collect()
+}
+
+/// Masked PSNR per part between two material sets on `mesh`: [`relit_psnrs`]
+/// with one candidate.
 pub fn relit_psnr(
     mesh: &Mesh,
     reference: Vec<PartMaterial>,
     candidate: Vec<PartMaterial>,
     options: &RelitOptions,
 ) -> Result<Vec<Option<f64>>, String> {
+    Ok(relit_psnrs(mesh, reference, vec![candidate], options)?.remove(0))
+}
+
+/// Masked PSNR per part of every candidate material set against `reference`
+/// on `mesh` (one vector per candidate), all rendered
+/// with [`relight::render`] from [`HELD_OUT_AZIMUTHS`] at
+/// [`HELD_OUT_ELEVATION`] under the relighting preview's held-out lightings
+/// (`options.environment` alone, then the north-east and south-east point
+/// lights over it), every ray through its pixel's centre. Squared errors of display values are pooled over every
+/// view and lighting before the PSNR (peak 1) is taken; a part no view sees
+/// gets `None`.
+pub fn relit_psnrs(
+    mesh: &Mesh,
+    reference: Vec<PartMaterial>,
+    candidates: Vec<Vec<PartMaterial>>,
+    options: &RelitOptions,
+) -> Result<Vec<Vec<Option<f64>>>, String> {
     let environment = setups::builtin_environment(&options.environment).ok_or_else(|| {
         format!(
             "unknown environment `{}` (expected one of {})",
@@ -474,7 +575,10 @@ pub fn relit_psnr(
         .collect();
     let bvh = Bvh::new(mesh);
     let reference = Scene::new(mesh, &bvh, reference).map_err(|e| e.to_string())?;
-    let candidate = Scene::new(mesh, &bvh, candidate).map_err(|e| e.to_string())?;
+    let candidates = candidates
+        .into_iter()
+        .map(|c| Scene::new(mesh, &bvh, c).map_err(|e| e.to_string()))
+        .collect::<Result<Vec<_>, _>>()?;
     // Rays through pixel centres: each pixel then shows exactly the part its
     // id names, and no neighbour's material leaks into a part's score.
     let render_options = RenderOptions {
@@ -484,34 +588,45 @@ pub fn relit_psnr(
         ..Default::default()
     };
     let parts = mesh.parts.len();
-    let (mut sums, mut counts) = (vec![0.0f64; parts], vec![0usize; parts]);
+    let mut sums = vec![vec![0.0f64; parts]; candidates.len()];
+    let mut counts = vec![0usize; parts];
     for camera in &cameras {
         for setup in &lightings {
             let a = relight::render(&reference, camera, &setup.lighting, &render_options);
-            let b = relight::render(&candidate, camera, &setup.lighting, &render_options);
-            for ((ra, rb), &id) in a.radiance.iter().zip(&b.radiance).zip(&a.part_ids) {
-                let Some(k) = (id as usize).checked_sub(1).filter(|k| *k < parts) else {
-                    continue;
-                };
-                let d = relight::display(*ra, render_options.exposure)
-                    - relight::display(*rb, render_options.exposure);
-                sums[k] += f64::from(d.length_squared()) / 3.0;
-                counts[k] += 1;
+            for (c, candidate) in candidates.iter().enumerate() {
+                let b = relight::render(candidate, camera, &setup.lighting, &render_options);
+                for ((ra, rb), &id) in a.radiance.iter().zip(&b.radiance).zip(&a.part_ids) {
+                    let Some(k) = (id as usize).checked_sub(1).filter(|k| *k < parts) else {
+                        continue;
+                    };
+                    let d = relight::display(*ra, render_options.exposure)
+                        - relight::display(*rb, render_options.exposure);
+                    sums[c][k] += f64::from(d.length_squared()) / 3.0;
+                }
+            }
+            for &id in &a.part_ids {
+                if let Some(k) = (id as usize).checked_sub(1).filter(|k| *k < parts) {
+                    counts[k] += 1;
+                }
             }
         }
     }
     Ok(sums
         .iter()
-        .zip(&counts)
-        .map(|(&sum, &n)| {
-            (n > 0).then(|| {
-                let mse = sum / n as f64;
-                if mse == 0.0 {
-                    f64::INFINITY
-                } else {
-                    -10.0 * mse.log10()
-                }
-            })
+        .map(|sums| {
+            sums.iter()
+                .zip(&counts)
+                .map(|(&sum, &n)| {
+                    (n > 0).then(|| {
+                        let mse = sum / n as f64;
+                        if mse == 0.0 {
+                            f64::INFINITY
+                        } else {
+                            -10.0 * mse.log10()
+                        }
+                    })
+                })
+                .collect()
         })
         .collect())
 }
@@ -522,6 +637,10 @@ fn yes_no(v: Option<bool>) -> String {
 
 fn db(v: Option<f64>) -> String {
     v.map_or("-".into(), |x| format!("{x:.2}"))
+}
+
+fn gain(v: Option<f64>) -> String {
+    v.map_or("-".into(), |x| format!("{x:+.2}"))
 }
 
 fn percent(v: Option<f64>) -> String {
@@ -564,13 +683,23 @@ pub fn print_table(table: &EvalTable, out: &mut dyn Write) -> std::io::Result<()
         .max(7);
     writeln!(
         out,
-        "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10}  {:truth_w$}  {:matched_w$}  agent (first 3)",
-        "item", "part", "cat@1", "cat@3", "material", "fit_psnr", "relit_psnr", "truth", "matched",
+        "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10} {:>10} {:>6}  {:truth_w$}  {:matched_w$}  agent (first 3)",
+        "item",
+        "part",
+        "cat@1",
+        "cat@3",
+        "material",
+        "fit_psnr",
+        "relit_psnr",
+        "start_relit",
+        "gain",
+        "truth",
+        "matched",
     )?;
     for r in &table.rows {
         writeln!(
             out,
-            "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10}  {:truth_w$}  {:matched_w$}  {}",
+            "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10} {:>10} {:>6}  {:truth_w$}  {:matched_w$}  {}",
             r.item,
             r.part,
             yes_no(r.category_top1),
@@ -578,6 +707,8 @@ pub fn print_table(table: &EvalTable, out: &mut dyn Write) -> std::io::Result<()
             yes_no(r.material_top1),
             db(r.fit_psnr),
             db(r.relit_psnr),
+            db(r.start_relit_psnr),
+            gain(r.relit_gain()),
             truth(r),
             r.matched_material.as_deref().unwrap_or("-"),
             if r.agent_categories.is_empty() {
@@ -595,7 +726,7 @@ pub fn print_table(table: &EvalTable, out: &mut dyn Write) -> std::io::Result<()
     let m = table.means();
     writeln!(
         out,
-        "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10}",
+        "{:item_w$}  {:part_w$}  {:>5} {:>5} {:>8} {:>8} {:>10} {:>10} {:>6}",
         "mean",
         format!("{} parts", table.rows.len()),
         percent(m.category_top1),
@@ -603,7 +734,19 @@ pub fn print_table(table: &EvalTable, out: &mut dyn Write) -> std::io::Result<()
         percent(m.material_top1),
         db(m.fit_psnr),
         db(m.relit_psnr),
+        db(m.start_relit_psnr),
+        gain(m.relit_gain),
     )?;
+    let gains: Vec<f64> = table.rows.iter().filter_map(PartRow::relit_gain).collect();
+    if !gains.is_empty() {
+        let worse = gains.iter().filter(|g| **g < -1.0).count();
+        let better = gains.iter().filter(|g| **g > 1.0).count();
+        writeln!(
+            out,
+            "the fit against its unfitted start, relit: {better} of {} parts more than 1 dB better, {worse} more than 1 dB worse",
+            gains.len()
+        )?;
+    }
     for (item, why) in &table.notes {
         let whom = if item == "*" {
             "every item".to_string()
@@ -638,6 +781,8 @@ pub fn csv(table: &EvalTable) -> String {
             flag(r.material_top1),
             num(r.fit_psnr),
             num(r.relit_psnr),
+            num(r.start_relit_psnr),
+            num(r.relit_gain()),
             csv_field(r.true_category.as_deref().unwrap_or("")),
             csv_field(&r.agent_categories.join(" ")),
             csv_field(r.true_material.as_deref().unwrap_or("")),
@@ -648,12 +793,14 @@ pub fn csv(table: &EvalTable) -> String {
     }
     let m = table.means();
     out.push_str(&format!(
-        "mean,,{},{},{},{},{},,,,\n",
+        "mean,,{},{},{},{},{},{},{},,,,\n",
         num(m.category_top1),
         num(m.category_top3),
         num(m.material_top1),
         num(m.fit_psnr),
-        num(m.relit_psnr)
+        num(m.relit_psnr),
+        num(m.start_relit_psnr),
+        num(m.relit_gain)
     ));
     out
 }
@@ -703,8 +850,8 @@ mod tests {
         let text = csv(&table);
         let lines: Vec<&str> = text.lines().collect();
         assert_eq!(lines[0], CSV_HEADER);
-        assert_eq!(lines[2], "\"chair, 1\",seat,0,,,,,,,,");
-        assert_eq!(lines[4], "mean,,0.5000,,,25.0000,,,,,");
+        assert_eq!(lines[2], "\"chair, 1\",seat,0,,,,,,,,,,");
+        assert_eq!(lines[4], "mean,,0.5000,,,25.0000,,,,,,,");
     }
 
     /// A unit cube as two parts (the top face and the other five), with UVs.

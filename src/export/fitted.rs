@@ -47,6 +47,8 @@ struct PartDoc {
     fit_psnr: Option<f32>,
     #[serde(default)]
     view: Option<usize>,
+    #[serde(default)]
+    start_uv_scale: Option<f32>,
 }
 
 fn one() -> f32 {
@@ -79,6 +81,10 @@ pub struct FittedPart {
     pub fit_psnr: Option<f32>,
     /// The view the part was fitted in.
     pub view: Option<usize>,
+    /// The UV scale the fit started from (the matched one, before the
+    /// UV-scale search), when the optimiser records it: with `material` at
+    /// its library defaults, the unfitted start that evaluations compare with.
+    pub start_uv_scale: Option<f32>,
 }
 
 /// One fitted room light.
@@ -154,6 +160,7 @@ impl FittedModel {
                 uv_scale: p.uv_scale,
                 fit_psnr: p.fit_psnr,
                 view: p.view,
+                start_uv_scale: p.start_uv_scale.filter(|s| s.is_finite() && *s > 0.0),
             });
         }
         Ok(Self {

@@ -28,7 +28,7 @@
 //! Output `fitted` (dir), read by `materials.export` and `preview.relight`:
 //! - `fitted.json`:
 //!   `{"parts": [{"name", "material", "category", "graph", "uv_scale",
-//!   "fit_psnr", "view"}], "lights": [{"name", "rgb", "centre", "edge_u",
+//!   "fit_psnr", "view", "start_uv_scale"}], "lights": [{"name", "rgb", "centre", "edge_u",
 //!   "edge_v"}], "loss_curve": {"total", "resized", "pixel", "stat", "gram"},
 //!   "best_iteration", "resolution", "map_size", "services": {"references":
 //!   {"backend", "synthetic", "note"}}}` (no timings: the output is the same
@@ -40,6 +40,9 @@
 //!   PSNR (dB, display values, at most 99) against the reference in the part's view at
 //!   the working resolution, `null` for a part no view shows (which keeps its
 //!   initial material); `view` is the part's candidate view index or `null`;
+//!   `start_uv_scale` is the UV scale the fit started from (from the
+//!   matches, before the UV-scale search), so that the unfitted start (the
+//!   matched material at its defaults, at that scale) can be rebuilt;
 //!   `rgb` is a light's fitted linear radiance; the light is the rectangle
 //!   `centre + a edge_u + b edge_v`, `a, b` in `[-1/2, 1/2]`, emitting on the
 //!   side of `edge_u x edge_v`, in the mesh's normalised frame.
@@ -280,8 +283,8 @@ impl StageKind for MaterialsOptimize {
     // 3: weak priors, lights in stage 1, the placement search; 4: UV-scale
     // trials longer, at larger steps, scored on the pattern alone; 5:
     // specular lobes aimed at and widened to their light cells, placements
-    // searched in the UV-scale trials.
-    const VERSION: u32 = 5;
+    // searched in the UV-scale trials; 6: `start_uv_scale` recorded.
+    const VERSION: u32 = 6;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); weak Gaussian priors toward the matched materials and the room's lights (a MAP fit, so that a colour cast the images cannot place is split by what is expected); Adam, stage 1 materials and (at small steps) lights, stage 2 both, the patterns' offsets and phases chosen by trial at the start of stage 2; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
@@ -584,6 +587,7 @@ impl StageKind for MaterialsOptimize {
                 "uv_scale": result.uv_scales[p],
                 "fit_psnr": fit_psnr[p].map(|v| v.min(MAX_PSNR)),
                 "view": part_view[p].map(|slot| view_ids[slot]),
+                "start_uv_scale": uv_scales[p],
             }));
         }
         let lights: Vec<serde_json::Value> = scene

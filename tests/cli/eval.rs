@@ -80,7 +80,7 @@ fn eval_scores_a_demo_run_against_its_ground_truth() {
     let mut lines = csv.lines();
     let header: Vec<&str> = lines.next().unwrap().split(',').collect();
     assert_eq!(
-        header[..7],
+        header[..9],
         [
             "item",
             "part",
@@ -88,7 +88,9 @@ fn eval_scores_a_demo_run_against_its_ground_truth() {
             "category_top3",
             "material_top1",
             "fit_psnr",
-            "relit_psnr"
+            "relit_psnr",
+            "start_relit_psnr",
+            "relit_gain"
         ]
     );
     let rows: Vec<BTreeMap<&str, &str>> = lines
@@ -175,6 +177,16 @@ fn eval_scores_a_demo_run_against_its_ground_truth() {
                 "{}: relit {relit}",
                 row["part"]
             );
+            // The unfitted start is scored beside the fit, and the gain is
+            // the difference of the two.
+            let start: f64 = row["start_relit_psnr"].parse().unwrap();
+            let gain: f64 = row["relit_gain"].parse().unwrap();
+            assert!(
+                start.is_finite() && start > 5.0,
+                "{}: start {start}",
+                row["part"]
+            );
+            assert!((gain - (relit - start)).abs() < 1e-3, "{}", row["part"]);
         }
     } else {
         // Without a fit, its columns are empty and the table says why.
@@ -220,7 +232,47 @@ fn eval_of_a_real_service_run_invents_nothing() {
     let csv = std::fs::read_to_string(project.path("table.csv")).unwrap();
     let lines: Vec<&str> = csv.lines().collect();
     assert_eq!(lines.len(), 2, "header and an empty mean row: {csv}");
-    assert_eq!(lines[1], "mean,,,,,,,,,,");
+    assert_eq!(lines[1], "mean,,,,,,,,,,,,");
+}
+
+/// With the fit switched off, the exported material is the start itself, so
+/// the baseline column must score exactly what the fitted column scores: the
+/// start is rebuilt from the run's records, not from a second run.
+#[test]
+fn eval_scores_the_unfitted_start_as_the_fit_when_nothing_is_fitted() {
+    let project = Project::new();
+    let mut args = demo_args(&project);
+    for set in [
+        "stage.optimize.params.material_iters=0",
+        "stage.optimize.params.joint_iters=0",
+        "stage.optimize.params.uv_scale_factors=[]",
+        "stage.optimize.params.placement_steps=0",
+    ] {
+        args.push("--set".into());
+        args.push(set.into());
+    }
+    run(&project, &["run", "--until", "optimize"], &args).success();
+    run(
+        &project,
+        &["eval", "run", "--resolution", "48", "--samples", "1"],
+        &args,
+    )
+    .success();
+    let csv = std::fs::read_to_string(project.path("out/eval.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    let column = |name: &str| header.iter().position(|h| *h == name).unwrap();
+    let (relit, start) = (column("relit_psnr"), column("start_relit_psnr"));
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.len() > 1, "{csv}");
+    for row in &rows {
+        let (a, b): (f64, f64) = (row[relit].parse().unwrap(), row[start].parse().unwrap());
+        assert!(
+            (a - b).abs() < 0.01,
+            "{}: fitted {a} vs start {b}\n{csv}",
+            row[1]
+        );
+    }
 }
 
 #[test]
