@@ -14,6 +14,7 @@ mod fake_a1111;
 mod fuzz;
 mod harness;
 mod kill;
+mod matcher_server;
 mod matching;
 mod optimize;
 mod report;
