@@ -1,4 +1,5 @@
-//! Small shared helpers: hex digests and a stable, seeded random number generator.
+//! Small shared helpers: hex digests, a stable, seeded random number
+//! generator, and the edit distance behind "did you mean" suggestions.
 //!
 //! The generator is written here rather than taken from `rand` because cached
 //! results must stay reproducible forever: `rand`'s `StdRng` is explicitly allowed
@@ -21,6 +22,22 @@ pub fn hex(bytes: &[u8]) -> String {
 /// The sha256 of `bytes`, as 64 hex digits.
 pub fn sha256_hex(bytes: &[u8]) -> String {
     hex(&Sha256::digest(bytes))
+}
+
+/// The Levenshtein distance between two strings, in characters.
+pub fn edit_distance(a: &str, b: &str) -> usize {
+    let b: Vec<char> = b.chars().collect();
+    let mut row: Vec<usize> = (0..=b.len()).collect();
+    for (i, ca) in a.chars().enumerate() {
+        let mut prev = row[0];
+        row[0] = i + 1;
+        for (j, cb) in b.iter().enumerate() {
+            let cur = row[j + 1];
+            row[j + 1] = (prev + usize::from(ca != *cb)).min(row[j] + 1).min(cur + 1);
+            prev = cur;
+        }
+    }
+    row[b.len()]
 }
 
 /// A 64-bit seed derived from any number of labelled parts (e.g. the workflow

@@ -13,17 +13,40 @@
 //! (`POST /prompt`), polls `GET /history/{prompt_id}` at `poll_interval_ms`
 //! for at most `max_wait_s`, and downloads the first output image
 //! (`GET /view`), which must decode and have the requested size.
+//!
+//! The other views see the front reference through `ReferenceOnlySimple`
+//! (ComfyUI_experiments) when the server has that node, else through a
+//! shuffle ControlNet: ComfyUI has no built-in counterpart of A1111's
+//! `reference_only`. A queued graph keeps running on the server whatever
+//! happens to the connection that queued it, so each call names its job (a
+//! `prompt_id` and a `client_id` of its own) and, when the answer to
+//! `POST /prompt` is lost, looks the job up in `/history` and `/queue` before
+//! queueing it again.
 
 use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, PoisonError};
 
 use image::DynamicImage;
 use serde_json::{Map, Value, json};
 
 use super::codec::{decode_image, expect_size, gray_png, rgb_png};
-use super::config::{ComfyUiConfig, Transport};
+use super::config::{ComfyUiConfig, ReferenceMode, ServiceConfig, Transport};
 use super::diffusion::{Diffusion, DiffusionOutput, DiffusionRequest};
 use super::error::ServiceError;
 use super::http::{FormPart, HttpClient};
+
+/// The adapter's version, in the cache key: 2 since the other views use
+/// `ReferenceOnlySimple` when the server has it.
+pub const ADAPTER_VERSION: u32 = 2;
+
+/// The ComfyUI_experiments node that conditions on a reference image the way
+/// A1111's `reference_only` does.
+pub const REFERENCE_ONLY_NODE: &str = "ReferenceOnlySimple";
+
+/// How many recent history entries a lost job is looked for in, on servers
+/// that do not take the `prompt_id` it was sent with.
+const LOOKUP_HISTORY_ITEMS: &str = "64";
 
 /// The placeholders every template may use.
 pub const BUILTIN_PLACEHOLDERS: [&str; 20] = [
@@ -168,6 +191,9 @@ pub struct ComfyUi {
     http: HttpClient,
     front: GraphTemplate,
     reference: GraphTemplate,
+    reference_only: GraphTemplate,
+    /// Whether the server has [`REFERENCE_ONLY_NODE`], once asked.
+    has_reference_only: Arc<Mutex<Option<bool>>>,
 }
 
 impl ComfyUi {
@@ -192,9 +218,41 @@ impl ComfyUi {
         Ok(Self {
             front: parse(&config.templates.front)?,
             reference: parse(&config.templates.reference)?,
+            reference_only: parse(&config.templates.reference_only)?,
+            has_reference_only: Arc::default(),
             config: config.clone(),
             http,
         })
+    }
+
+    /// An adapter that asks the server for its nodes once per service and
+    /// process, not once per item.
+    pub fn shared(
+        service: &ServiceConfig,
+        config: &ComfyUiConfig,
+        http: HttpClient,
+    ) -> Result<Self, ServiceError> {
+        Ok(Self {
+            has_reference_only: super::shared_once(service),
+            ..Self::with_client(config, http)?
+        })
+    }
+
+    /// Whether the server has [`REFERENCE_ONLY_NODE`] (`GET /object_info/NODE`
+    /// answers `{}` for a node it lacks).
+    fn server_has_reference_only(&self) -> Result<bool, ServiceError> {
+        let mut known = self
+            .has_reference_only
+            .lock()
+            .unwrap_or_else(PoisonError::into_inner);
+        if let Some(has) = *known {
+            return Ok(has);
+        }
+        let path = format!("object_info/{REFERENCE_ONLY_NODE}");
+        let info = self.http.get_json(&path)?;
+        let has = info.get(REFERENCE_ONLY_NODE).is_some_and(Value::is_object);
+        *known = Some(has);
+        Ok(has)
     }
 
     fn bad_request(&self, what: String) -> ServiceError {
@@ -212,13 +270,14 @@ impl ComfyUi {
         }
     }
 
-    /// The graph queued for `request`, given the names the uploads got.
+    /// The graph queued for `request` from `template`, given the names the
+    /// uploads got.
     pub fn graph(
         &self,
         request: &DiffusionRequest,
+        template: &GraphTemplate,
         uploaded: &Map<String, Value>,
     ) -> Result<Value, ServiceError> {
-        let template = self.template_for(request);
         let (width, height) = request.size();
         let c = &self.config;
         let mut values = Map::new();
@@ -255,20 +314,49 @@ impl ComfyUi {
             .map_err(|what| self.bad_request(format!("the graph template's {what}")))
     }
 
-    fn template_for(&self, request: &DiffusionRequest) -> &GraphTemplate {
-        if request.front_reference.is_some() {
-            &self.reference
-        } else {
-            &self.front
+    /// The template for `request` and how it conditions on the front
+    /// reference (`none` for the front view, `controlnet`, or the node name).
+    pub fn template_for(
+        &self,
+        request: &DiffusionRequest,
+    ) -> Result<(&GraphTemplate, &'static str), ServiceError> {
+        if request.front_reference.is_none() {
+            return Ok((&self.front, "none"));
         }
+        let reference_only = match self.config.reference_mode {
+            ReferenceMode::Controlnet => false,
+            ReferenceMode::Auto => self.server_has_reference_only()?,
+            ReferenceMode::ReferenceOnly => {
+                if !self.server_has_reference_only()? {
+                    return Err(ServiceError::NotOnServer {
+                        service: self.http.service().to_string(),
+                        missing: Box::new(super::error::Missing {
+                            what: "node (for `reference_mode = \"reference-only\"`; it comes with comfyanonymous/ComfyUI_experiments)".into(),
+                            name: REFERENCE_ONLY_NODE.into(),
+                            endpoint: self
+                                .http
+                                .endpoint("GET", &format!("object_info/{REFERENCE_ONLY_NODE}")),
+                            listed: 0,
+                            closest: Vec::new(),
+                        }),
+                    });
+                }
+                true
+            }
+        };
+        Ok(if reference_only {
+            (&self.reference_only, REFERENCE_ONLY_NODE)
+        } else {
+            (&self.reference, "controlnet")
+        })
     }
 
     /// Uploads the images the template uses; returns placeholder -> name.
     fn upload_conditions(
         &self,
         request: &DiffusionRequest,
+        template: &GraphTemplate,
     ) -> Result<Map<String, Value>, ServiceError> {
-        let template = self.template_for(request);
         let mut images: Vec<(&str, Vec<u8>)> = Vec::new();
         if template.uses("normal_image") {
             images.push(("normal_image", rgb_png(&request.normal)));
@@ -328,11 +416,16 @@ impl ComfyUi {
         Ok(names)
     }
 
-    /// Queues `graph`; returns the prompt id.
+    /// Queues `graph` under a job id of its own; returns the prompt id. When
+    /// the answer is lost, the job is looked up before it is queued again.
     fn queue(&self, graph: Value) -> Result<String, ServiceError> {
-        let answer = self.http.post_json(
+        let id = job_id(&graph);
+        let client_id = format!("texpro-flow-{id}");
+        let lookup = || self.find_job(&id, &client_id);
+        let answer = self.http.post_job(
             "prompt",
-            &json!({ "prompt": graph, "client_id": "texpro-flow" }),
+            &json!({ "prompt": graph, "client_id": client_id, "prompt_id": id }),
+            Some(&lookup),
         )?;
         if let Some(errors) = answer.get("node_errors").and_then(Value::as_object)
             && !errors.is_empty()
@@ -348,6 +441,46 @@ impl ComfyUi {
             .and_then(Value::as_str)
             .map(str::to_string)
             .ok_or_else(|| self.malformed("POST", "prompt", "no `prompt_id` in the answer".into()))
+    }
+
+    /// Whether the server has the job queued as `id` (servers since 2025 take
+    /// the `prompt_id` they are sent) or, on older ones that name jobs
+    /// themselves, one sent with `client_id`: its `POST /prompt` answer if so.
+    fn find_job(&self, id: &str, client_id: &str) -> Result<Option<Value>, ServiceError> {
+        let found = |prompt_id: &str| Some(json!({ "prompt_id": prompt_id, "node_errors": {} }));
+        let history = self.http.get_json(&format!("history/{id}"))?;
+        if history.get(id).is_some() {
+            return Ok(found(id));
+        }
+        // Queue and history items are `[number, prompt_id, graph, extra_data, outputs]`.
+        let ours = |item: &Value| {
+            item.get(1).and_then(Value::as_str) == Some(id)
+                || item
+                    .get(3)
+                    .and_then(|e| e.get("client_id"))
+                    .and_then(Value::as_str)
+                    == Some(client_id)
+        };
+        let queue = self.http.get_json("queue")?;
+        for list in ["queue_running", "queue_pending"] {
+            let items = queue
+                .get(list)
+                .and_then(Value::as_array)
+                .into_iter()
+                .flatten();
+            if let Some(item) = items.into_iter().find(|item| ours(item)) {
+                return Ok(item.get(1).and_then(Value::as_str).and_then(found));
+            }
+        }
+        let recent = self
+            .http
+            .get_json_query("history", &[("max_items", LOOKUP_HISTORY_ITEMS)])?;
+        let entry = recent
+            .as_object()
+            .into_iter()
+            .flatten()
+            .find(|(_, entry)| entry.get("prompt").is_some_and(ours));
+        Ok(entry.and_then(|(prompt_id, _)| found(prompt_id)))
     }
 
     /// Polls the history until the job has an output image; returns its
@@ -450,10 +583,34 @@ fn execution_error(status: Option<&Value>) -> String {
     "the server reports an error without details".into()
 }
 
+/// A job id no other call shares (ComfyUI's own are uuid4): the graph's
+/// digest with the process, the time and a counter, laid out as a uuid.
+fn job_id(graph: &Value) -> String {
+    static CALLS: AtomicU64 = AtomicU64::new(0);
+    let nanos = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    let seed = format!(
+        "{graph}\u{0}{}\u{0}{nanos}\u{0}{}",
+        std::process::id(),
+        CALLS.fetch_add(1, Ordering::Relaxed)
+    );
+    let h = crate::util::sha256_hex(seed.as_bytes());
+    format!(
+        "{}-{}-4{}-8{}-{}",
+        &h[0..8],
+        &h[8..12],
+        &h[13..16],
+        &h[17..20],
+        &h[20..32]
+    )
+}
+
 impl Diffusion for ComfyUi {
     fn generate(&self, request: &DiffusionRequest) -> Result<DiffusionOutput, ServiceError> {
-        let uploaded = self.upload_conditions(request)?;
-        let graph = self.graph(request, &uploaded)?;
+        let (template, reference) = self.template_for(request)?;
+        let uploaded = self.upload_conditions(request, template)?;
+        let graph = self.graph(request, template, &uploaded)?;
         let job = self.queue(graph)?;
         let (filename, subfolder, kind) = self.wait_for_image(&job)?;
         let png = self.http.get_bytes(
@@ -471,7 +628,11 @@ impl Diffusion for ComfyUi {
         expect_size(service, &what, &image, width, height)?;
         Ok(DiffusionOutput {
             image: DynamicImage::to_rgb8(&image),
-            info: json!({ "prompt_id": job, "checkpoint": self.config.checkpoint }),
+            info: json!({
+                "prompt_id": job,
+                "checkpoint": self.config.checkpoint,
+                "reference": reference,
+            }),
         })
     }
 }
@@ -480,9 +641,12 @@ impl Diffusion for ComfyUi {
 mod tests {
     use super::*;
     use crate::services::config::{
-        BackendConfig, DEFAULT_COMFYUI_REFERENCE_TEMPLATE, DEFAULT_COMFYUI_TEMPLATE, ServiceConfig,
+        BackendConfig, DEFAULT_COMFYUI_REFERENCE_ONLY_TEMPLATE, DEFAULT_COMFYUI_REFERENCE_TEMPLATE,
+        DEFAULT_COMFYUI_TEMPLATE, ServiceConfig,
     };
-    use crate::services::loopback::{Fault, fake_comfyui, parse_multipart, ramp};
+    use crate::services::loopback::{
+        Fault, fake_comfyui, fake_comfyui_with, parse_multipart, ramp,
+    };
     use image::RgbImage;
     use std::path::Path;
     use std::sync::Arc;
@@ -526,6 +690,9 @@ mod tests {
         assert!(front.uses("normal_image") && !front.uses("reference_image"));
         let other = GraphTemplate::parse(DEFAULT_COMFYUI_REFERENCE_TEMPLATE, &Map::new()).unwrap();
         assert!(other.uses("normal_image") && other.uses("reference_image"));
+        let only =
+            GraphTemplate::parse(DEFAULT_COMFYUI_REFERENCE_ONLY_TEMPLATE, &Map::new()).unwrap();
+        assert!(only.uses("normal_image") && only.uses("reference_image"));
     }
 
     #[test]
@@ -602,7 +769,16 @@ mod tests {
 
         let queued = server.requests_to("/prompt");
         assert_eq!(queued.len(), 1);
-        let graph = &queued[0].json()["prompt"];
+        let sent = queued[0].json();
+        let id = sent["prompt_id"].as_str().unwrap();
+        assert_eq!(id.len(), 36, "a uuid of its own: {id}");
+        assert_eq!(sent["client_id"], format!("texpro-flow-{id}"));
+        assert_eq!(out.info["prompt_id"], id, "the server took it");
+        assert_eq!(
+            out.info["reference"], "controlnet",
+            "no ReferenceOnlySimple here"
+        );
+        let graph = &sent["prompt"];
         let nodes = graph.as_object().unwrap();
         let by_class = |class: &str| -> Vec<&Value> {
             nodes
@@ -708,6 +884,97 @@ mod tests {
             Fault::Truncated,
         ]);
         comfy.generate(&request(true)).unwrap();
+    }
+
+    /// A queued graph keeps running whatever happens to the connection that
+    /// queued it: a lost answer is looked up, not queued again.
+    #[test]
+    fn a_lost_prompt_answer_is_looked_up_before_queueing_again() {
+        for takes_prompt_id in [true, false] {
+            let server = fake_comfyui_with(takes_prompt_id, false);
+            let (comfy, _) = adapter(&server.url(), "");
+            // The answer to `POST /prompt` is cut off after the job was queued.
+            server.inject([Fault::Cue("upload".into()), Fault::Truncated]);
+            let out = comfy.generate(&request(true)).unwrap();
+            assert_eq!(out.image, ramp(64, 32));
+            assert_eq!(
+                server.requests_to("/prompt").len(),
+                1,
+                "found by {}, not queued twice",
+                if takes_prompt_id {
+                    "its prompt_id"
+                } else {
+                    "its client_id"
+                }
+            );
+            assert_eq!(server.requests_to("/queue").len(), 1, "found running");
+        }
+        // A gateway error before the job was queued: looked up, not found, queued again once.
+        let server = fake_comfyui();
+        let (comfy, _) = adapter(&server.url(), "");
+        server.inject([
+            Fault::Cue("upload".into()),
+            Fault::Status {
+                status: 502,
+                retry_after: None,
+            },
+        ]);
+        comfy.generate(&request(true)).unwrap();
+        assert_eq!(server.requests_to("/prompt").len(), 2);
+        assert_eq!(server.requests_to("/queue").len(), 1);
+    }
+
+    #[test]
+    fn the_other_views_use_reference_only_simple_when_the_server_has_it() {
+        let server = fake_comfyui_with(true, true);
+        let (comfy, _) = adapter(&server.url(), "");
+        let out = comfy.generate(&request(false)).unwrap();
+        assert_eq!(out.image, ramp(64, 32));
+        assert_eq!(out.info["reference"], "ReferenceOnlySimple");
+        comfy.generate(&request(false)).unwrap();
+        assert_eq!(
+            server.requests_to("/object_info/ReferenceOnlySimple").len(),
+            1,
+            "asked once"
+        );
+        let graph = server.requests_to("/prompt")[0].json()["prompt"].clone();
+        let node = |class: &str| {
+            graph
+                .as_object()
+                .unwrap()
+                .values()
+                .find(|n| n["class_type"] == class)
+                .unwrap_or_else(|| panic!("no {class}"))
+                .clone()
+        };
+        assert_eq!(node("ReferenceOnlySimple")["inputs"]["batch_size"], 1);
+        assert_eq!(
+            node("LatentFromBatch")["inputs"]["batch_index"],
+            1,
+            "the generated image, not the reference"
+        );
+        assert_eq!(node("ImageScale")["inputs"]["width"], 64);
+        let nets: Vec<Value> = graph
+            .as_object()
+            .unwrap()
+            .values()
+            .filter(|n| n["class_type"] == "ControlNetLoader")
+            .cloned()
+            .collect();
+        assert_eq!(nets.len(), 1, "only the normal-map ControlNet");
+
+        // Forced either way.
+        let (comfy, _) = adapter(&server.url(), "reference_mode = \"controlnet\"");
+        assert_eq!(
+            comfy.generate(&request(false)).unwrap().info["reference"],
+            "controlnet"
+        );
+        let plain = fake_comfyui();
+        let (comfy, _) = adapter(&plain.url(), "reference_mode = \"reference-only\"");
+        let err = comfy.generate(&request(false)).unwrap_err();
+        assert_eq!(err.class(), "not-on-server", "{err}");
+        assert!(err.to_string().contains("node (for `reference_mode = \"reference-only\"`; it comes with comfyanonymous/ComfyUI_experiments) `ReferenceOnlySimple` is not on the server"), "{err}");
+        assert!(plain.requests_to("/prompt").is_empty());
     }
 
     #[test]

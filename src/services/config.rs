@@ -25,9 +25,15 @@ use crate::util::sha256_hex;
 pub const DEFAULT_COMFYUI_TEMPLATE: &str = include_str!("../../prompts/comfyui_controlnet.json");
 
 /// The default ComfyUI graph for the other views: the front template plus a
-/// second ControlNet that carries the front reference.
+/// second ControlNet (shuffle) that carries the front reference.
 pub const DEFAULT_COMFYUI_REFERENCE_TEMPLATE: &str =
     include_str!("../../prompts/comfyui_controlnet_reference.json");
+
+/// The default ComfyUI graph for the other views on a server with
+/// `ReferenceOnlySimple` (comfyanonymous/ComfyUI_experiments): the front
+/// reference steers the self-attention, as A1111's `reference_only` does.
+pub const DEFAULT_COMFYUI_REFERENCE_ONLY_TEMPLATE: &str =
+    include_str!("../../prompts/comfyui_reference_only.json");
 
 /// A configuration problem in one `[services.NAME]` table.
 #[derive(Debug, thiserror::Error)]
@@ -137,7 +143,9 @@ pub struct Transport {
     pub max_concurrency: usize,
     /// Seconds to wait for a TCP/TLS connection (default 10).
     pub connect_timeout_s: f64,
-    /// Seconds one request may take, response body included (default 300).
+    /// Seconds one request may take, response body included (default 300;
+    /// 1800 for `a1111`, whose txt2img answers only when the image is done and
+    /// is never sent twice once it reached the server).
     pub request_timeout_s: f64,
     /// Retries after the first attempt on transient failures (default 4).
     pub max_retries: u32,
@@ -343,9 +351,15 @@ pub struct A1111Config {
     /// authenticating proxy; none by default.
     #[serde(default)]
     pub api_key_env: Option<String>,
-    /// The checkpoint, sent as `override_settings.sd_model_checkpoint`; the
-    /// server's loaded model when absent (then it is not in the cache key,
-    /// so name it for reproducible caches).
+    /// Environment variable holding `user:password` for a web UI started with
+    /// `--api-auth` (HTTP Basic); none by default. Not with `api_key_env`.
+    #[serde(default)]
+    pub basic_auth_env: Option<String>,
+    /// The checkpoint, sent as `override_settings.sd_model_checkpoint` and
+    /// checked against `GET /sdapi/v1/sd-models` before the first call (the
+    /// web UI silently uses its loaded model for a name it does not know), and
+    /// against each answer's `info`. The server's loaded model when absent
+    /// (then it is not in the cache key, so name it for reproducible caches).
     #[serde(default)]
     pub checkpoint: Option<String>,
     /// `sampler_name` (default `Euler a`).
@@ -405,10 +419,21 @@ pub struct ComfyUiConfig {
     /// the shipped `prompts/comfyui_controlnet.json` when absent.
     #[serde(default)]
     pub template: Option<PathBuf>,
-    /// The graph for the other views (conditioned on the front reference);
-    /// the shipped `prompts/comfyui_controlnet_reference.json` when absent.
+    /// The graph for the other views that feeds the front reference through
+    /// a ControlNet; the shipped `prompts/comfyui_controlnet_reference.json`
+    /// (shuffle) when absent.
     #[serde(default)]
     pub reference_template: Option<PathBuf>,
+    /// The graph for the other views with `ReferenceOnlySimple`; the shipped
+    /// `prompts/comfyui_reference_only.json` when absent.
+    #[serde(default)]
+    pub reference_only_template: Option<PathBuf>,
+    /// How the other views see the front reference: `auto` (default) uses
+    /// `reference_only_template` when the server has the `ReferenceOnlySimple`
+    /// node (`GET /object_info/ReferenceOnlySimple`) and `reference_template`
+    /// otherwise; `reference-only` requires the node; `controlnet` never uses it.
+    #[serde(default)]
+    pub reference_mode: ReferenceMode,
     /// `{{checkpoint}}` (default `v1-5-pruned-emaonly.safetensors`).
     #[serde(default = "defaults::comfyui_checkpoint")]
     pub checkpoint: String,
@@ -458,13 +483,28 @@ pub struct ComfyUiConfig {
     pub templates: ComfyUiTemplates,
 }
 
-/// The two graph templates of a `comfyui` service, as text.
+/// How a `comfyui` service conditions the other views on the front reference.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, Serialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum ReferenceMode {
+    /// `ReferenceOnlySimple` when the server has it, the ControlNet graph otherwise.
+    #[default]
+    Auto,
+    /// Always `ReferenceOnlySimple`; a server without it is an error.
+    ReferenceOnly,
+    /// Always the ControlNet graph (`reference_template`).
+    Controlnet,
+}
+
+/// The graph templates of a `comfyui` service, as text.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct ComfyUiTemplates {
     /// The front-view graph.
     pub front: String,
-    /// The other-view graph.
+    /// The other-view graph with the front reference through a ControlNet.
     pub reference: String,
+    /// The other-view graph with `ReferenceOnlySimple`.
+    pub reference_only: String,
 }
 
 /// `http` matcher: `POST {url}/match` (protocol in `docs/services.md`).
@@ -666,10 +706,14 @@ impl Transport {
             }
             _ => 1,
         };
+        let default_timeout = match backend {
+            BackendConfig::A1111(_) => 1800.0,
+            _ => 300.0,
+        };
         Self {
             max_concurrency: raw.max_concurrency.unwrap_or(default_concurrency),
             connect_timeout_s: raw.connect_timeout_s.unwrap_or(10.0),
-            request_timeout_s: raw.request_timeout_s.unwrap_or(300.0),
+            request_timeout_s: raw.request_timeout_s.unwrap_or(default_timeout),
             max_retries: raw.max_retries.unwrap_or(4),
             retry_base_delay_ms: raw.retry_base_delay_ms.unwrap_or(500),
             retry_max_delay_ms: raw.retry_max_delay_ms.unwrap_or(30_000),
@@ -780,6 +824,14 @@ impl BackendConfig {
         var.filter(|v| !v.is_empty())
     }
 
+    /// The environment variable holding `user:password` for HTTP Basic auth.
+    pub fn basic_auth_env(&self) -> Option<&str> {
+        match self {
+            Self::A1111(c) => c.basic_auth_env.as_deref().filter(|v| !v.is_empty()),
+            _ => None,
+        }
+    }
+
     /// Validates fields whose type alone does not say enough, fills defaults
     /// that depend on other fields, and reads template files.
     fn check(&mut self, service: &str, base_dir: &Path) -> Result<(), ConfigError> {
@@ -823,6 +875,15 @@ impl BackendConfig {
                 if c.steps == 0 {
                     return Err(bad("steps", "must be at least 1".into()));
                 }
+                if c.api_key_env.as_deref().is_some_and(|v| !v.is_empty())
+                    && c.basic_auth_env.as_deref().is_some_and(|v| !v.is_empty())
+                {
+                    return Err(bad(
+                        "basic_auth_env",
+                        "cannot be combined with `api_key_env`: both set the `Authorization` header"
+                            .into(),
+                    ));
+                }
                 let units = [
                     Some(c.normal_unit()),
                     Some(c.reference_unit()),
@@ -864,10 +925,15 @@ impl BackendConfig {
                 c.templates = ComfyUiTemplates {
                     front: read(&c.template, DEFAULT_COMFYUI_TEMPLATE)?,
                     reference: read(&c.reference_template, DEFAULT_COMFYUI_REFERENCE_TEMPLATE)?,
+                    reference_only: read(
+                        &c.reference_only_template,
+                        DEFAULT_COMFYUI_REFERENCE_ONLY_TEMPLATE,
+                    )?,
                 };
                 for (field, text) in [
                     ("template", &c.templates.front),
                     ("reference_template", &c.templates.reference),
+                    ("reference_only_template", &c.templates.reference_only),
                 ] {
                     crate::services::comfyui::GraphTemplate::parse(text, &c.params)
                         .map_err(|e| bad(field, format!("is not a usable graph: {e}")))?;
@@ -922,6 +988,7 @@ impl BackendConfig {
             }
             Self::A1111(c) => json!({
                 "protocol": protocol,
+                "adapter": crate::services::a1111::ADAPTER_VERSION,
                 "checkpoint": c.checkpoint,
                 "sampler_name": c.sampler_name,
                 "scheduler": c.scheduler,
@@ -935,6 +1002,9 @@ impl BackendConfig {
                 "protocol": protocol,
                 "template_sha256": sha256_hex(c.templates.front.as_bytes()),
                 "reference_template_sha256": sha256_hex(c.templates.reference.as_bytes()),
+                "reference_only_template_sha256": sha256_hex(c.templates.reference_only.as_bytes()),
+                "reference_mode": c.reference_mode,
+                "adapter": crate::services::comfyui::ADAPTER_VERSION,
                 "checkpoint": c.checkpoint,
                 "controlnet_model": c.controlnet_model,
                 "controlnet_strength": c.controlnet_strength,
@@ -1271,6 +1341,33 @@ mod tests {
             .map(|k| k.as_str())
             .collect();
         assert_eq!(keys, TRANSPORT_FIELDS);
+    }
+
+    #[test]
+    fn a1111_takes_basic_auth_and_waits_longer() {
+        let c = parse("protocol = \"a1111\"\nbasic_auth_env = \"A1111_AUTH\"").unwrap();
+        assert_eq!(c.backend.basic_auth_env(), Some("A1111_AUTH"));
+        assert_eq!(
+            c.transport.request_timeout_s, 1800.0,
+            "a txt2img is never sent twice"
+        );
+        assert_eq!(
+            parse("protocol = \"comfyui\"")
+                .unwrap()
+                .transport
+                .request_timeout_s,
+            300.0
+        );
+        let err =
+            parse("protocol = \"a1111\"\nbasic_auth_env = \"A1111_AUTH\"\napi_key_env = \"KEY\"")
+                .unwrap_err();
+        assert!(
+            err.to_string()
+                .contains("`basic_auth_env` cannot be combined with `api_key_env`"),
+            "{err}"
+        );
+        let a = parse("protocol = \"a1111\"").unwrap();
+        assert_eq!(a.identity(), c.identity(), "credentials are not results");
     }
 
     #[test]

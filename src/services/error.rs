@@ -16,9 +16,17 @@ pub enum ServiceError {
     /// The table is unusable.
     #[error(transparent)]
     Config(#[from] ConfigError),
-    /// The environment variable that should hold the API key is unset or empty.
-    #[error("service `{service}`: environment variable `{var}` (its `api_key_env`) is not set")]
-    MissingApiKey { service: String, var: String },
+    /// The environment variable that should hold the credentials is unset or
+    /// empty, or does not hold what its field asks for.
+    #[error("service `{service}`: environment variable `{var}` (its `{field}`) {what}")]
+    MissingApiKey {
+        service: String,
+        var: String,
+        /// `api_key_env` or `basic_auth_env`.
+        field: &'static str,
+        /// `is not set`, or what the value must look like.
+        what: String,
+    },
     /// No connection, or the connection broke, on every attempt.
     #[error("service `{service}`: cannot reach `{endpoint}` after {attempts} attempt(s): {detail}")]
     Connect {
@@ -70,6 +78,35 @@ pub enum ServiceError {
         endpoint: String,
         wait_s: f64,
         max_s: f64,
+    },
+    /// A request that starts work on the server (a txt2img, a queued graph)
+    /// reached it but got no complete answer; it is not sent again, since the
+    /// server may still be doing that work and a second copy would double it.
+    #[error(
+        "service `{service}`: `{endpoint}` {what} after the request was sent; the server may still be generating, so it was not sent again (that would queue the same GPU work twice){hint}"
+    )]
+    NotResent {
+        service: String,
+        endpoint: String,
+        /// What happened: `gave no answer within 1800 s`, `lost the connection (...)`.
+        what: String,
+        /// What the user can do about it.
+        hint: String,
+    },
+    /// A model, module or node the configuration names is not on the server,
+    /// which would otherwise go on without it and answer 200 anyway.
+    #[error("service `{service}`: {missing}")]
+    NotOnServer {
+        service: String,
+        missing: Box<Missing>,
+    },
+    /// A 200 answer that did not do what was asked (another model, a
+    /// ControlNet unit that did not run); nothing of it is kept.
+    #[error("service `{service}`: `{endpoint}` answered, but {what}; the image is discarded")]
+    Unfaithful {
+        service: String,
+        endpoint: String,
+        what: String,
     },
     /// A success status whose body is not what the protocol promises.
     #[error("service `{service}`: malformed response from `{endpoint}`: {what}")]
@@ -129,6 +166,9 @@ impl ServiceError {
             Self::Status { .. } => "http-status",
             Self::QuotaExhausted { .. } => "quota",
             Self::RetryAfterTooLong { .. } => "rate-limited",
+            Self::NotResent { .. } => "not-resent",
+            Self::NotOnServer { .. } => "not-on-server",
+            Self::Unfaithful { .. } => "unfaithful-response",
             Self::Malformed { .. } => "malformed-response",
             Self::BadImage { .. } => "bad-image",
             Self::BadRequest { .. } => "bad-request",
@@ -138,6 +178,41 @@ impl ServiceError {
             Self::Command { .. } => "command",
             Self::Io { .. } => "io",
         }
+    }
+}
+
+/// What [`ServiceError::NotOnServer`] found missing, and what is there instead.
+#[derive(Debug)]
+pub struct Missing {
+    /// `checkpoint`, `ControlNet model of unit `normal``, ...
+    pub what: String,
+    /// The configured name.
+    pub name: String,
+    /// Where the server lists what it has.
+    pub endpoint: String,
+    /// How many names the server listed.
+    pub listed: usize,
+    /// The listed names closest to `name`, closest first.
+    pub closest: Vec<String>,
+}
+
+impl std::fmt::Display for Missing {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let listed = match self.listed {
+            0 => "none".to_string(),
+            1 => "1 entry".to_string(),
+            n => format!("{n} entries"),
+        };
+        write!(
+            f,
+            "{} `{}` is not on the server (`{}` lists {listed})",
+            self.what, self.name, self.endpoint
+        )?;
+        if !self.closest.is_empty() {
+            let quoted: Vec<String> = self.closest.iter().map(|n| format!("`{n}`")).collect();
+            write!(f, "; closest: {}", quoted.join(", "))?;
+        }
+        Ok(())
     }
 }
 
@@ -202,25 +277,24 @@ fn collect_messages(value: &serde_json::Value, into: &mut Vec<String>) {
     }
 }
 
-/// `text` with every occurrence of each non-empty secret, and any bearer
-/// token, replaced by `[redacted]`.
+/// `text` with every occurrence of each non-empty secret, and any bearer or
+/// basic-auth token, replaced by `[redacted]`.
 pub(crate) fn scrub(text: &str, secrets: &[&str]) -> String {
     let mut out = text.to_string();
     for secret in secrets.iter().filter(|s| !s.is_empty()) {
         out = out.replace(secret, "[redacted]");
     }
-    redact_bearer_tokens(&out)
+    redact_tokens(&redact_tokens(&out, "Bearer "), "Basic ")
 }
 
 /// Servers sometimes echo the `Authorization` header they got; whatever
-/// follows `Bearer ` goes, whether or not we know it as our key.
-fn redact_bearer_tokens(text: &str) -> String {
-    const MARK: &str = "Bearer ";
+/// follows `Bearer ` (or `Basic `) goes, whether or not we know it as ours.
+fn redact_tokens(text: &str, mark: &'static str) -> String {
     let mut out = String::with_capacity(text.len());
     let mut rest = text;
-    while let Some(at) = rest.find(MARK) {
-        out.push_str(&rest[..at + MARK.len()]);
-        let after = &rest[at + MARK.len()..];
+    while let Some(at) = rest.find(mark) {
+        out.push_str(&rest[..at + mark.len()]);
+        let after = &rest[at + mark.len()..];
         let end = after
             .find(|c: char| c.is_whitespace() || c == '"' || c == '\'' || c == ',')
             .unwrap_or(after.len());
@@ -247,6 +321,11 @@ mod tests {
             out,
             "bad key [redacted] in header Authorization: Bearer [redacted], see \"Bearer [redacted]\""
         );
+        let basic = scrub(
+            "got Authorization: Basic dXNlcjpodW50ZXIy for hunter2",
+            &["hunter2"],
+        );
+        assert_eq!(basic, "got Authorization: Basic [redacted] for [redacted]");
     }
 
     #[test]

@@ -3,10 +3,16 @@
 //! [`HttpClient`] owns a blocking `reqwest` client (rustls) with the service's
 //! connect and request timeouts, the retry loop of [`super::retry`], the
 //! service's concurrency [`Limiter`] (one slot per attempt, so a waiting retry
-//! does not hold a slot), and the bearer key read from the environment at call
-//! time. Adapters call [`HttpClient::post_json`], [`HttpClient::get_json`],
+//! does not hold a slot), and the credentials (a bearer key, or HTTP Basic
+//! `user:password`) read from the environment at call time. Adapters call
+//! [`HttpClient::post_json`], [`HttpClient::get_json`],
 //! [`HttpClient::get_bytes`] and [`HttpClient::post_multipart`] and never see
 //! retries, keys or transport errors.
+//!
+//! A request that starts GPU work ([`HttpClient::post_job`]) is retried more
+//! carefully: only when nothing reached the server (no connection), or after
+//! asking the server whether the first copy arrived; a server error (5xx,
+//! such as CUDA out of memory) is retried at most once.
 //!
 //! The blocking client runs its own runtime thread and must not be used from
 //! inside an async context; stages run on plain (rayon) threads.
@@ -31,7 +37,21 @@ pub type Sleeper = Arc<dyn Fn(Duration) + Send + Sync>;
 /// threaded test binary is unsound (and `unsafe` in edition 2024).
 pub type EnvLookup = Arc<dyn Fn(&str) -> Option<String> + Send + Sync>;
 
-/// A service's connection: base URL, timeouts, retries, limiter, key.
+/// Where a service's credentials come from: the name of an environment
+/// variable, read at call time and never stored.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Credentials {
+    /// `Authorization: Bearer <key>`.
+    Bearer(String),
+    /// HTTP Basic auth (A1111's `--api-auth`); the variable holds `user:password`.
+    Basic(String),
+}
+
+/// Asks a server whether a job request whose answer was lost arrived after
+/// all; `Some` is the answer the request would have had.
+pub type Lookup<'a> = &'a dyn Fn() -> Result<Option<Value>, ServiceError>;
+
+/// A service's connection: base URL, timeouts, retries, limiter, credentials.
 #[derive(Clone)]
 pub struct HttpClient {
     service: String,
@@ -40,7 +60,7 @@ pub struct HttpClient {
     policy: RetryPolicy,
     request_timeout: Duration,
     limiter: Arc<Limiter>,
-    api_key_env: Option<String>,
+    credentials: Option<Credentials>,
     sleeper: Sleeper,
     env: EnvLookup,
 }
@@ -51,7 +71,7 @@ impl std::fmt::Debug for HttpClient {
             .field("service", &self.service)
             .field("base", &redacted_url(&self.base))
             .field("policy", &self.policy)
-            .field("api_key_env", &self.api_key_env)
+            .field("credentials", &self.credentials)
             .finish_non_exhaustive()
     }
 }
@@ -76,10 +96,27 @@ enum Body {
     Multipart { boundary: String, bytes: Vec<u8> },
 }
 
+/// How a request may be repeated.
+#[derive(Clone, Copy)]
+enum Mode<'a> {
+    /// Safe to repeat (reads, uploads, chat completions).
+    Plain,
+    /// Starts work on the server: repeated only when it cannot have arrived,
+    /// or when the lookup (if any) says it did not; 5xx at most once.
+    Job(Option<Lookup<'a>>),
+}
+
 /// Why one attempt failed, before the retry loop decides what to do.
 enum Failure {
-    Connect(String),
-    Timeout,
+    /// `sent` is false when no connection was made, so nothing reached the
+    /// server; true when it broke after the request went out.
+    Connect {
+        detail: String,
+        sent: bool,
+    },
+    Timeout {
+        sent: bool,
+    },
     Status {
         status: u16,
         verdict: StatusVerdict,
@@ -121,7 +158,9 @@ impl HttpClient {
             policy: RetryPolicy::from_transport(transport),
             request_timeout,
             limiter: Limiter::new(transport.max_concurrency),
-            api_key_env: api_key_env.filter(|v| !v.is_empty()).map(str::to_string),
+            credentials: api_key_env
+                .filter(|v| !v.is_empty())
+                .map(|v| Credentials::Bearer(v.to_string())),
             sleeper: Arc::new(std::thread::sleep),
             env: Arc::new(|var| std::env::var(var).ok()),
         })
@@ -136,6 +175,13 @@ impl HttpClient {
     /// Replaces how the client waits between attempts (tests record instead).
     pub fn with_sleeper(mut self, sleeper: Sleeper) -> Self {
         self.sleeper = sleeper;
+        self
+    }
+
+    /// Sends HTTP Basic credentials from the variable `var` (`user:password`)
+    /// instead of any bearer key.
+    pub fn with_basic_auth(mut self, var: &str) -> Self {
+        self.credentials = Some(Credentials::Basic(var.to_string()));
         self
     }
 
@@ -175,25 +221,60 @@ impl HttpClient {
             service: self.service.clone(),
             what: format!("cannot encode the request body: {e}"),
         })?;
-        let reply = self.send("POST", path, &[], Body::Json(bytes))?;
+        let reply = self.send("POST", path, &[], Body::Json(bytes), Mode::Plain)?;
+        self.parse_json("POST", path, &reply)
+    }
+
+    /// `POST` a JSON body that starts work on the server (a generation or a
+    /// queued job) and parse a JSON answer. A failure after the request went
+    /// out (a timeout, a broken connection, an answer cut off) is retried only
+    /// when `lookup` is given and finds no trace of the first copy; without
+    /// one it fails with [`ServiceError::NotResent`]. A 5xx is retried at
+    /// most once (after the lookup, when there is one).
+    pub fn post_job(
+        &self,
+        path: &str,
+        body: &Value,
+        lookup: Option<Lookup<'_>>,
+    ) -> Result<Value, ServiceError> {
+        let bytes = serde_json::to_vec(body).map_err(|e| ServiceError::BadRequest {
+            service: self.service.clone(),
+            what: format!("cannot encode the request body: {e}"),
+        })?;
+        let reply = self.send("POST", path, &[], Body::Json(bytes), Mode::Job(lookup))?;
         self.parse_json("POST", path, &reply)
     }
 
     /// `GET` a JSON document.
     pub fn get_json(&self, path: &str) -> Result<Value, ServiceError> {
-        let reply = self.send("GET", path, &[], Body::Empty)?;
+        self.get_json_query(path, &[])
+    }
+
+    /// `GET` a JSON document, with query parameters (encoded here).
+    pub fn get_json_query(
+        &self,
+        path: &str,
+        query: &[(&str, &str)],
+    ) -> Result<Value, ServiceError> {
+        let reply = self.send("GET", path, query, Body::Empty, Mode::Plain)?;
         self.parse_json("GET", path, &reply)
     }
 
     /// `GET` raw bytes, with query parameters (encoded here).
     pub fn get_bytes(&self, path: &str, query: &[(&str, &str)]) -> Result<Vec<u8>, ServiceError> {
-        self.send("GET", path, query, Body::Empty)
+        self.send("GET", path, query, Body::Empty, Mode::Plain)
     }
 
     /// `POST` a `multipart/form-data` body and parse a JSON answer.
     pub fn post_multipart(&self, path: &str, parts: &[FormPart]) -> Result<Value, ServiceError> {
         let (boundary, bytes) = encode_multipart(parts);
-        let reply = self.send("POST", path, &[], Body::Multipart { boundary, bytes })?;
+        let reply = self.send(
+            "POST",
+            path,
+            &[],
+            Body::Multipart { boundary, bytes },
+            Mode::Plain,
+        )?;
         self.parse_json("POST", path, &reply)
     }
 
@@ -225,6 +306,7 @@ impl HttpClient {
         path: &str,
         query: &[(&str, &str)],
         body: Body,
+        mode: Mode<'_>,
     ) -> Result<Vec<u8>, ServiceError> {
         let endpoint = self.endpoint(method, path);
         let url = self
@@ -233,26 +315,60 @@ impl HttpClient {
                 service: self.service.clone(),
                 what: format!("`{path}` does not form a url with the service's base"),
             })?;
-        let key = self.api_key()?;
-        let secrets: Vec<&str> = key.iter().map(String::as_str).collect();
+        let auth = self.authorization()?;
+        let secrets: Vec<&str> = auth.iter().flat_map(|a| a.secrets()).collect();
         let mut backoff = self.policy.backoff();
         let mut attempts = 0u32;
+        let mut server_errors = 0u32;
         loop {
             attempts += 1;
             let failure = {
                 let _permit = self.limiter.acquire();
-                match self.attempt(method, &url, &body, key.as_deref(), &secrets) {
+                match self.attempt(method, &url, &body, auth.as_ref(), &secrets) {
                     Ok(bytes) => return Ok(bytes),
                     Err(failure) => failure,
                 }
             };
-            let retryable = match &failure {
-                Failure::Connect(_) | Failure::Timeout => true,
-                Failure::Status { verdict, .. } => *verdict == StatusVerdict::Transient,
+            let server_error = matches!(&failure, Failure::Status { status, .. } if *status >= 500);
+            server_errors += u32::from(server_error);
+            let retryable = match (&failure, mode) {
+                (Failure::Connect { sent, .. } | Failure::Timeout { sent }, Mode::Job(lookup)) => {
+                    if *sent && lookup.is_none() {
+                        return Err(self.not_resent(failure, &endpoint));
+                    }
+                    true
+                }
+                (Failure::Connect { .. } | Failure::Timeout { .. }, Mode::Plain) => true,
+                (Failure::Status { verdict, .. }, Mode::Job(_)) if server_error => {
+                    *verdict == StatusVerdict::Transient && server_errors <= 1
+                }
+                (Failure::Status { verdict, .. }, _) => *verdict == StatusVerdict::Transient,
             };
+            // Before sending a job again, ask whether the first copy arrived.
+            let ambiguous = server_error
+                || matches!(
+                    failure,
+                    Failure::Connect { sent: true, .. } | Failure::Timeout { sent: true }
+                );
+            if let (true, true, Mode::Job(Some(lookup))) = (retryable, ambiguous, mode)
+                && let Some(found) = lookup()?
+            {
+                tracing::warn!(
+                    service = %self.service,
+                    %endpoint,
+                    "the answer was lost but the server has the job; not sent again: {}",
+                    self.describe(&failure),
+                );
+                return serde_json::to_vec(&found).map_err(|e| ServiceError::Malformed {
+                    service: self.service.clone(),
+                    endpoint: endpoint.clone(),
+                    what: format!("cannot re-encode the job found by the lookup: {e}"),
+                });
+            }
             let delay = if retryable { backoff.next() } else { None };
             let Some(delay) = delay else {
-                return Err(self.give_up(failure, &endpoint, attempts, retryable));
+                let retried = retryable || attempts > 1;
+                return Err(self.give_up(failure, &endpoint, attempts, retried));
             };
             let delay = match &failure {
                 Failure::Status {
@@ -287,15 +403,19 @@ impl HttpClient {
         method: &str,
         url: &Url,
         body: &Body,
-        key: Option<&str>,
+        auth: Option<&Authorization>,
         secrets: &[&str],
     ) -> Result<Vec<u8>, Failure> {
         let mut request: RequestBuilder = match method {
             "POST" => self.client.post(url.clone()),
             _ => self.client.get(url.clone()),
         };
-        if let Some(key) = key {
-            request = request.bearer_auth(key);
+        match auth {
+            Some(Authorization::Bearer(key)) => request = request.bearer_auth(key),
+            Some(Authorization::Basic { user, password, .. }) => {
+                request = request.basic_auth(user, Some(password));
+            }
+            None => {}
         }
         request = match body {
             Body::Empty => request,
@@ -309,18 +429,24 @@ impl HttpClient {
                 )
                 .body(bytes.clone()),
         };
-        let transport = |e: reqwest::Error| {
+        // A connect error means no connection was made, so nothing was sent;
+        // anything later may have reached the server.
+        let transport = |e: reqwest::Error, sent: bool| {
+            let sent = sent || !e.is_connect();
             if e.is_timeout() {
-                Failure::Timeout
+                Failure::Timeout { sent }
             } else {
-                Failure::Connect(scrub(&error_chain(&e), secrets))
+                Failure::Connect {
+                    detail: scrub(&error_chain(&e), secrets),
+                    sent,
+                }
             }
         };
-        let response = request.send().map_err(transport)?;
+        let response = request.send().map_err(|e| transport(e, false))?;
         let status = response.status().as_u16();
         let headers = response.headers().clone();
         // A body cut off mid-way is a broken connection, retried like one.
-        let bytes = response.bytes().map_err(transport)?.to_vec();
+        let bytes = response.bytes().map_err(|e| transport(e, true))?.to_vec();
         match classify(status, &headers, &bytes) {
             StatusVerdict::Success => Ok(bytes),
             verdict => Err(Failure::Status {
@@ -342,13 +468,13 @@ impl HttpClient {
         let service = self.service.clone();
         let endpoint = endpoint.to_string();
         match failure {
-            Failure::Connect(detail) => ServiceError::Connect {
+            Failure::Connect { detail, .. } => ServiceError::Connect {
                 service,
                 endpoint,
                 attempts,
                 detail,
             },
-            Failure::Timeout => ServiceError::Timeout {
+            Failure::Timeout { .. } => ServiceError::Timeout {
                 service,
                 endpoint,
                 attempts,
@@ -376,28 +502,97 @@ impl HttpClient {
         }
     }
 
+    /// The error of a job request that reached the server and will not be
+    /// sent again.
+    fn not_resent(&self, failure: Failure, endpoint: &str) -> ServiceError {
+        let timeout_s = self.request_timeout.as_secs_f64();
+        let (what, hint) = match failure {
+            Failure::Timeout { .. } => (
+                format!("gave no answer within {timeout_s} s"),
+                "; raise `request_timeout_s` if generations take longer".to_string(),
+            ),
+            other => (
+                format!("lost the connection ({})", self.describe(&other)),
+                String::new(),
+            ),
+        };
+        ServiceError::NotResent {
+            service: self.service.clone(),
+            endpoint: endpoint.to_string(),
+            what,
+            hint,
+        }
+    }
+
     fn describe(&self, failure: &Failure) -> String {
         match failure {
-            Failure::Connect(detail) => detail.clone(),
-            Failure::Timeout => format!("no answer within {:?}", self.request_timeout),
+            Failure::Connect { detail, .. } => detail.clone(),
+            Failure::Timeout { .. } => format!("no answer within {:?}", self.request_timeout),
             Failure::Status {
                 status, excerpt, ..
             } => format!("http {status}: {excerpt}"),
         }
     }
 
-    /// The key, read from the environment now so a rotated key takes effect
-    /// without a restart.
-    fn api_key(&self) -> Result<Option<String>, ServiceError> {
-        let Some(var) = &self.api_key_env else {
-            return Ok(None);
+    /// The credentials, read from the environment now so a rotated key takes
+    /// effect without a restart.
+    fn authorization(&self) -> Result<Option<Authorization>, ServiceError> {
+        let (var, field) = match &self.credentials {
+            None => return Ok(None),
+            Some(Credentials::Bearer(var)) => (var, "api_key_env"),
+            Some(Credentials::Basic(var)) => (var, "basic_auth_env"),
         };
-        match (self.env)(var) {
-            Some(key) if !key.trim().is_empty() => Ok(Some(key.trim().to_string())),
-            _ => Err(ServiceError::MissingApiKey {
-                service: self.service.clone(),
-                var: var.clone(),
-            }),
+        let missing = |what: &str| ServiceError::MissingApiKey {
+            service: self.service.clone(),
+            var: var.clone(),
+            field,
+            what: what.to_string(),
+        };
+        let value = match (self.env)(var) {
+            Some(value) if !value.trim().is_empty() => value.trim().to_string(),
+            _ => return Err(missing("is not set")),
+        };
+        Ok(Some(match &self.credentials {
+            Some(Credentials::Basic(_)) => {
+                let (user, password) = value
+                    .split_once(':')
+                    .filter(|(user, _)| !user.is_empty())
+                    .ok_or_else(|| {
+                    missing("must hold `user:password`, as given to `--api-auth`")
+                })?;
+                use base64::Engine as _;
+                let token = base64::engine::general_purpose::STANDARD.encode(&value);
+                Authorization::Basic {
+                    user: user.to_string(),
+                    password: password.to_string(),
+                    token,
+                }
+            }
+            _ => Authorization::Bearer(value),
+        }))
+    }
+}
+
+/// Credentials as read for one call; never stored beyond it.
+enum Authorization {
+    Bearer(String),
+    Basic {
+        user: String,
+        password: String,
+        /// `user:password` in base64, as the header carries it.
+        token: String,
+    },
+}
+
+impl Authorization {
+    /// What must never appear in an error: the key, or the password and the
+    /// header's token.
+    fn secrets(&self) -> Vec<&str> {
+        match self {
+            Self::Bearer(key) => vec![key.as_str()],
+            Self::Basic {
+                password, token, ..
+            } => vec![password.as_str(), token.as_str()],
         }
     }
 }
@@ -756,6 +951,161 @@ mod tests {
         assert_eq!(server.requests().len(), 8);
         let peak = peak.load(Ordering::SeqCst);
         assert!((1..=2).contains(&peak), "peak {peak}");
+    }
+
+    #[test]
+    fn basic_credentials_come_from_the_environment_and_never_show() {
+        let var = "TEXPRO_TEST_A1111_AUTH";
+        let server = Loopback::start(|req| {
+            // Echoes the header and the decoded password, as careless servers do.
+            let auth = req.header("authorization").unwrap_or_default();
+            Reply::text(
+                401,
+                &format!("Incorrect username or password: {auth} (hunter2-pw)"),
+            )
+        });
+        let env = |value: &'static str| -> EnvLookup {
+            Arc::new(move |v| (v == var).then(|| value.to_string()))
+        };
+        let client = HttpClient::new("svc", &server.url(), &fast_transport(), None)
+            .unwrap()
+            .with_basic_auth(var);
+        let err = client.get_json("/a").unwrap_err();
+        assert_eq!(err.class(), "missing-api-key");
+        assert!(err.to_string().contains("`basic_auth_env`"), "{err}");
+        let err = client
+            .clone()
+            .with_env(env("no-colon"))
+            .get_json("/a")
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("must hold `user:password`"),
+            "{err}"
+        );
+        assert!(server.requests().is_empty(), "nothing is sent without them");
+
+        let client = client.with_env(env("texpro:hunter2-pw"));
+        let err = client.get_json("/a").unwrap_err();
+        let sent = server.requests();
+        // base64("texpro:hunter2-pw")
+        assert_eq!(
+            sent[0].header("authorization").as_deref(),
+            Some("Basic dGV4cHJvOmh1bnRlcjItcHc=")
+        );
+        let shown = format!("{err} {err:?} {client:?}");
+        assert!(!shown.contains("hunter2-pw"), "{shown}");
+        assert!(!shown.contains("dGV4cHJvOmh1bnRlcjItcHc"), "{shown}");
+        assert!(shown.contains("Basic [redacted]"), "{shown}");
+    }
+
+    #[test]
+    fn a_job_that_timed_out_after_sending_is_not_sent_again() {
+        let server = echo();
+        server.inject([Fault::Stall(Duration::from_millis(800))]);
+        let transport = Transport {
+            request_timeout_s: 0.2,
+            ..fast_transport()
+        };
+        let (client, slept) = client(&server, &transport);
+        let err = client
+            .post_job("/sdapi/v1/txt2img", &serde_json::json!({"a": 1}), None)
+            .unwrap_err();
+        assert_eq!(err.class(), "not-resent", "{err}");
+        let text = err.to_string();
+        assert!(text.contains("gave no answer within 0.2 s"), "{text}");
+        assert!(text.contains("not sent again"), "{text}");
+        assert!(text.contains("raise `request_timeout_s`"), "{text}");
+        assert_eq!(server.requests().len(), 1, "sent once, not 1 + max_retries");
+        assert!(slept.lock().unwrap().is_empty());
+
+        // An answer cut off after the request went out: the same.
+        server.inject([Fault::Truncated]);
+        let err = client
+            .post_job("/sdapi/v1/txt2img", &serde_json::json!({"a": 1}), None)
+            .unwrap_err();
+        assert_eq!(err.class(), "not-resent", "{err}");
+        assert!(err.to_string().contains("lost the connection"), "{err}");
+        assert_eq!(server.requests().len(), 2);
+    }
+
+    #[test]
+    fn a_job_is_retried_when_nothing_was_sent_and_5xx_at_most_once() {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let client = HttpClient::new(
+            "svc",
+            &format!("http://127.0.0.1:{port}"),
+            &fast_transport(),
+            None,
+        )
+        .unwrap()
+        .with_sleeper(Arc::new(|_| {}));
+        let err = client
+            .post_job("/x", &serde_json::json!({}), None)
+            .unwrap_err();
+        assert_eq!(err.class(), "connect", "refused: nothing was sent: {err}");
+        assert!(err.to_string().contains("4 attempt(s)"), "{err}");
+
+        let server = echo();
+        server.inject(std::iter::repeat_n(
+            Fault::Status {
+                status: 500,
+                retry_after: None,
+            },
+            2,
+        ));
+        let (client, _) = self::client(&server, &fast_transport());
+        let err = client
+            .post_job("/x", &serde_json::json!({}), None)
+            .unwrap_err();
+        assert!(
+            err.to_string().contains("http 500 after 2 attempt(s)"),
+            "{err}"
+        );
+        assert_eq!(server.requests().len(), 2, "one retry of a server error");
+        // A 429 is not work done: the usual bound applies.
+        server.inject(std::iter::repeat_n(
+            Fault::Status {
+                status: 429,
+                retry_after: Some("0".into()),
+            },
+            2,
+        ));
+        client.post_job("/x", &serde_json::json!({}), None).unwrap();
+        assert_eq!(server.requests().len(), 2 + 3);
+    }
+
+    #[test]
+    fn a_lost_job_is_looked_up_before_it_is_sent_again() {
+        let server = echo();
+        server.inject([Fault::Stall(Duration::from_millis(800))]);
+        let transport = Transport {
+            request_timeout_s: 0.2,
+            ..fast_transport()
+        };
+        let (client, _) = client(&server, &transport);
+        let lookups = AtomicUsize::new(0);
+        let found = || {
+            lookups.fetch_add(1, Ordering::SeqCst);
+            Ok(Some(serde_json::json!({"prompt_id": "p-1"})))
+        };
+        let answer = client
+            .post_job("/prompt", &serde_json::json!({}), Some(&found))
+            .unwrap();
+        assert_eq!(answer["prompt_id"], "p-1");
+        assert_eq!(server.requests().len(), 1, "found, so not queued again");
+        assert_eq!(lookups.load(Ordering::SeqCst), 1);
+
+        server.inject([Fault::Truncated]);
+        let absent = || Ok(None);
+        let answer = client
+            .post_job("/prompt", &serde_json::json!({}), Some(&absent))
+            .unwrap();
+        assert_eq!(answer["path"], "/prompt", "not found, so sent again");
+        assert_eq!(server.requests().len(), 3);
     }
 
     #[test]

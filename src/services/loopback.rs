@@ -121,6 +121,8 @@ type Handler = dyn Fn(&Recorded) -> Reply + Send + Sync;
 struct Shared {
     handler: Box<Handler>,
     faults: Mutex<VecDeque<Fault>>,
+    /// Faults for the requests to one path, consumed before `faults`.
+    path_faults: Mutex<std::collections::HashMap<String, VecDeque<Fault>>>,
     requests: Mutex<Vec<Recorded>>,
     stop: AtomicBool,
 }
@@ -140,6 +142,7 @@ impl Loopback {
         let shared = Arc::new(Shared {
             handler: Box::new(handler),
             faults: Mutex::new(VecDeque::new()),
+            path_faults: Mutex::default(),
             requests: Mutex::new(Vec::new()),
             stop: AtomicBool::new(false),
         });
@@ -171,6 +174,18 @@ impl Loopback {
         self.shared.faults.lock().unwrap().extend(faults);
     }
 
+    /// Queues faults for the next requests to `path` only (the other
+    /// requests, such as an adapter's checks, pass by).
+    pub fn inject_at(&self, path: &str, faults: impl IntoIterator<Item = Fault>) {
+        self.shared
+            .path_faults
+            .lock()
+            .unwrap()
+            .entry(path.to_string())
+            .or_default()
+            .extend(faults);
+    }
+
     /// Every request received so far.
     pub fn requests(&self) -> Vec<Recorded> {
         self.shared.requests.lock().unwrap().clone()
@@ -200,7 +215,13 @@ fn serve(mut stream: TcpStream, state: &Shared) {
     let Some(mut request) = read_request(&stream) else {
         return;
     };
-    let fault = state.faults.lock().unwrap().pop_front();
+    let targeted = state
+        .path_faults
+        .lock()
+        .unwrap()
+        .get_mut(&request.path)
+        .and_then(VecDeque::pop_front);
+    let fault = targeted.or_else(|| state.faults.lock().unwrap().pop_front());
     if let Some(Fault::Cue(cue)) = &fault {
         request.cue = Some(cue.clone());
     }
@@ -462,39 +483,198 @@ pub fn fake_openai(reply_content: &'static str) -> Loopback {
     })
 }
 
-/// An A1111 web UI: `POST /sdapi/v1/txt2img` answers a ramp of the requested
-/// size followed by the ControlNet detect maps, as the extension does. Cues:
-/// `wrong-size` (an image 8 px narrower), `bad-base64`.
+/// The checkpoints [`fake_a1111`] lists at `GET /sdapi/v1/sd-models`, as the
+/// web UI does (`title`, `model_name`, `hash`, `sha256`, `filename`, `config`);
+/// the first one is loaded at start.
+pub fn a1111_checkpoints() -> Value {
+    let dir = "/home/user/stable-diffusion-webui/models/Stable-diffusion";
+    json!([
+        {"title": "v1-5-pruned-emaonly.safetensors [6ce0161689]", "model_name": "v1-5-pruned-emaonly",
+         "hash": "6ce0161689", "sha256": "6ce0161689b3853acaa03779ec93eafe75a02f4ced659bee03f50797806fa2fa",
+         "filename": format!("{dir}/v1-5-pruned-emaonly.safetensors"), "config": null},
+        {"title": "sd15.safetensors [e1441589a6]", "model_name": "sd15",
+         "hash": "e1441589a6", "sha256": "e1441589a6f3c5a53f5f54d0975a18a7feb7cdf0b0dee276dfc3331ae376a053",
+         "filename": format!("{dir}/sd15.safetensors"), "config": null},
+        {"title": "xl/sd_xl_base_1.0.safetensors [31e35c80fc]", "model_name": "xl_sd_xl_base_1.0",
+         "hash": "31e35c80fc", "sha256": "31e35c80fc4829d14f90153f4c74cd59c90b779f6afe05a74cd6120b893f7e5b",
+         "filename": format!("{dir}/xl/sd_xl_base_1.0.safetensors"), "config": null},
+    ])
+}
+
+/// `GET /controlnet/model_list` of [`fake_a1111`]: `name [hash]`, as the
+/// extension lists its models.
+pub fn a1111_controlnet_models() -> Value {
+    json!({"model_list": [
+        "control_v11e_sd15_shuffle [526bfdae]",
+        "control_v11f1p_sd15_depth [cfd03158]",
+        "control_v11p_sd15_canny [d14c016b]",
+        "control_v11p_sd15_normalbae [316696f1]",
+    ]})
+}
+
+/// `GET /controlnet/module_list` of [`fake_a1111`] (names, or the UI labels
+/// with `alias_names=true`), with `module_detail`.
+pub fn a1111_controlnet_modules(alias_names: bool) -> Value {
+    // (name, label, model_free)
+    let modules = [
+        ("none", "none", false),
+        ("canny", "canny", false),
+        ("depth_midas", "depth_midas", false),
+        ("normal_bae", "normal_bae", false),
+        ("shuffle", "shuffle", false),
+        ("reference_only", "reference_only", true),
+        ("reference_adain", "reference_adain", true),
+        ("invert", "invert (from white bg & black line)", false),
+    ];
+    let pick = |m: &(&'static str, &'static str, bool)| -> &'static str {
+        if alias_names { m.1 } else { m.0 }
+    };
+    let detail: serde_json::Map<String, Value> = modules
+        .iter()
+        .map(|m| {
+            (
+                pick(m).to_string(),
+                json!({"model_free": m.2, "sliders": []}),
+            )
+        })
+        .collect();
+    json!({"module_list": modules.iter().map(pick).collect::<Vec<_>>(), "module_detail": detail})
+}
+
+/// An A1111 web UI with the ControlNet extension, answering the way the real
+/// ones do, quirks included: `GET /sdapi/v1/sd-models` and the extension's
+/// `/controlnet/model_list` and `/controlnet/module_list`; `POST
+/// /sdapi/v1/txt2img` answers a ramp of the requested size, then one detect
+/// map per unit that ran, and `info` as the web UI's JSON string. An unknown
+/// `sd_model_checkpoint` is dropped silently (the loaded model is used), a
+/// unit with an unknown module stops every unit (no `ControlNet N` entries,
+/// no maps) and a unit whose model is not listed stops them after the
+/// entries were written (no maps). Cues: `wrong-size` (an image 8 px
+/// narrower), `bad-base64`, `other-model` (runs the loaded model whatever was
+/// asked), `no-detect-maps` (the units fail as with a model of another SD
+/// version).
 pub fn fake_a1111() -> Loopback {
-    Loopback::start(|req| {
-        if req.path != "/sdapi/v1/txt2img" {
-            return Reply::json(404, &json!({"detail": "Not Found"}));
+    let loaded = Arc::new(Mutex::new(0usize));
+    Loopback::start(move |req| {
+        let checkpoints = a1111_checkpoints();
+        let checkpoints = checkpoints.as_array().expect("a list");
+        match (req.method.as_str(), req.path.as_str()) {
+            ("GET", "/sdapi/v1/sd-models") => return Reply::json(200, &json!(checkpoints)),
+            ("GET", "/controlnet/model_list") => {
+                return Reply::json(200, &a1111_controlnet_models());
+            }
+            ("GET", "/controlnet/module_list") => {
+                let alias = req.query_param("alias_names").as_deref() == Some("true");
+                return Reply::json(200, &a1111_controlnet_modules(alias));
+            }
+            ("POST", "/sdapi/v1/txt2img") => {}
+            _ => return Reply::json(404, &json!({"detail": "Not Found"})),
         }
         let body = req.json();
         let width = body["width"].as_u64().unwrap_or(512) as u32;
         let height = body["height"].as_u64().unwrap_or(512) as u32;
-        let shown_width = if req.cue.as_deref() == Some("wrong-size") {
+        let cue = req.cue.as_deref();
+        // The web UI's lookup of `sd_model_checkpoint`: exact aliases only.
+        let wanted = body["override_settings"]["sd_model_checkpoint"].as_str();
+        let mut loaded = loaded.lock().unwrap();
+        if let Some(found) = wanted.and_then(|w| {
+            checkpoints.iter().position(|c| {
+                let stem = c["filename"]
+                    .as_str()
+                    .unwrap_or("")
+                    .rsplit('/')
+                    .next()
+                    .unwrap_or("");
+                let stem = stem.rsplit_once('.').map_or(stem, |(s, _)| s);
+                [&c["title"], &c["model_name"], &c["hash"], &c["sha256"]]
+                    .iter()
+                    .any(|v| v.as_str() == Some(w))
+                    || stem == w
+                    || c["title"]
+                        .as_str()
+                        .and_then(|t| t.rsplit_once(" ["))
+                        .map(|(n, _)| n)
+                        == Some(w)
+            })
+        }) && cue != Some("other-model")
+        {
+            *loaded = found;
+        }
+        let model = &checkpoints[*loaded];
+        let stem = model["filename"]
+            .as_str()
+            .unwrap_or("")
+            .rsplit('/')
+            .next()
+            .unwrap_or("");
+        let stem = stem.rsplit_once('.').map_or(stem, |(s, _)| s).to_string();
+        let shown_width = if cue == Some("wrong-size") {
             width - 8
         } else {
             width
         };
-        let mut images = vec![if req.cue.as_deref() == Some("bad-base64") {
+        let mut images = vec![if cue == Some("bad-base64") {
             "iVBORw0KGgo!!!not-base64".to_string()
         } else {
             ramp_png_base64(shown_width, height)
         }];
-        let units = body["alwayson_scripts"]["controlnet"]["args"]
+        let units: Vec<Value> = body["alwayson_scripts"]["controlnet"]["args"]
             .as_array()
-            .map_or(0, Vec::len);
-        for _ in 0..units {
-            images.push(ramp_png_base64(width / 2, height / 2));
+            .cloned()
+            .unwrap_or_default();
+        let modules = a1111_controlnet_modules(false);
+        let models = a1111_controlnet_models();
+        let known_module = |u: &Value| {
+            modules["module_list"]
+                .as_array()
+                .unwrap()
+                .contains(&u["module"])
+        };
+        let model_free = |u: &Value| {
+            modules["module_detail"][u["module"].as_str().unwrap_or("")]["model_free"] == true
+        };
+        let known_model = |u: &Value| {
+            let wanted = u["model"].as_str().unwrap_or("").to_lowercase();
+            models["model_list"].as_array().unwrap().iter().any(|m| {
+                let m = m.as_str().unwrap_or("");
+                m.to_lowercase() == wanted
+                    || m.rsplit_once(" [").map(|(n, _)| n.to_lowercase()) == Some(wanted.clone())
+            })
+        };
+        let mut extra = serde_json::Map::new();
+        if units.iter().all(known_module) {
+            for (i, u) in units.iter().enumerate() {
+                extra.insert(
+                    format!("ControlNet {i}"),
+                    json!(format!(
+                        "Module: {}, Model: {}, Weight: {}, Resize Mode: {}, Processor Res: 512, Threshold A: 0.5, Threshold B: 0.5, Guidance Start: {}, Guidance End: {}, Pixel Perfect: {}, Control Mode: {}",
+                        u["module"].as_str().unwrap_or(""), u["model"].as_str().unwrap_or(""), u["weight"],
+                        u["resize_mode"].as_str().unwrap_or(""), u["guidance_start"], u["guidance_end"],
+                        if u["pixel_perfect"] == true { "True" } else { "False" },
+                        u["control_mode"].as_str().unwrap_or(""),
+                    )),
+                );
+            }
+            let ran = units.iter().all(|u| model_free(u) || known_model(u))
+                && cue != Some("no-detect-maps")
+                && body["override_settings"]["control_net_no_detectmap"] != true;
+            if ran {
+                images.extend(units.iter().map(|_| ramp_png_base64(width, height)));
+            }
         }
         let info = json!({
-            "prompt": body["prompt"],
-            "seed": body["seed"],
-            "sd_model_name": "v1-5-pruned-emaonly",
-            "sd_model_hash": "6ce0161689",
-            "sampler_name": body["sampler_name"],
+            "prompt": body["prompt"], "all_prompts": [body["prompt"]],
+            "negative_prompt": body["negative_prompt"], "all_negative_prompts": [body["negative_prompt"]],
+            "seed": body["seed"], "all_seeds": [body["seed"]], "subseed": 1785541385, "all_subseeds": [1785541385],
+            "subseed_strength": 0, "width": width, "height": height,
+            "sampler_name": body["sampler_name"], "cfg_scale": body["cfg_scale"], "steps": body["steps"],
+            "batch_size": 1, "restore_faces": false, "face_restoration_model": null,
+            "sd_model_name": stem, "sd_model_hash": model["hash"],
+            "sd_vae_name": null, "sd_vae_hash": null, "seed_resize_from_w": -1, "seed_resize_from_h": -1,
+            "denoising_strength": null, "extra_generation_params": extra, "index_of_first_image": 0,
+            "infotexts": [format!("{}\nSteps: {}, Model: {stem}", body["prompt"].as_str().unwrap_or(""), body["steps"])],
+            "styles": [], "job_timestamp": "20250101120000", "clip_skip": 1,
+            "is_using_inpainting_conditioning": false, "version": "v1.10.1",
         });
         Reply::json(
             200,
@@ -504,21 +684,66 @@ pub fn fake_a1111() -> Loopback {
 }
 
 /// A ComfyUI server: uploads are stored, a queued graph finishes after one
-/// pending poll, its `SaveImage` output is a ramp of the graph's latent size.
+/// pending poll, its `SaveImage` output is a ramp of the graph's latent size
+/// (`EmptyLatentImage`, or the `ImageScale` of a reference-only graph). It
+/// takes the `prompt_id` it is sent, as servers since 2025 do (unless made
+/// with [`fake_comfyui_with`]`(false, ..)`), lists jobs at `GET /queue` and
+/// `GET /history`, and has the `ReferenceOnlySimple` node when asked to.
 /// Cues on `POST /prompt`: `node-error` (a 400 with `node_errors`),
 /// `exec-error` (the job fails), `never` (the job never finishes),
 /// `wrong-size`.
 pub fn fake_comfyui() -> Loopback {
+    fake_comfyui_with(true, false)
+}
+
+/// [`fake_comfyui`], choosing whether it takes the client's `prompt_id` and
+/// whether it has `ReferenceOnlySimple`.
+pub fn fake_comfyui_with(takes_prompt_id: bool, reference_only: bool) -> Loopback {
     struct Job {
         width: u32,
         height: u32,
         polls: u32,
         cue: Option<String>,
+        /// `[number, prompt_id, graph, extra_data, outputs]`, as queue and
+        /// history items are.
+        item: Value,
     }
-    let jobs: Arc<Mutex<std::collections::HashMap<String, Job>>> = Arc::default();
+    let jobs: Arc<Mutex<std::collections::BTreeMap<String, Job>>> = Arc::default();
     let next = Arc::new(AtomicU64::new(1));
     Loopback::start(move |req| {
         match (req.method.as_str(), req.path.as_str()) {
+            ("GET", "/object_info/ReferenceOnlySimple") => {
+                let info = if reference_only {
+                    json!({"ReferenceOnlySimple": {
+                        "input": {"required": {"model": ["MODEL"], "reference": ["LATENT"],
+                                  "batch_size": ["INT", {"default": 1, "min": 1, "max": 64}]}},
+                        "input_order": {"required": ["model", "reference", "batch_size"]},
+                        "output": ["MODEL", "LATENT"], "output_is_list": [false, false],
+                        "output_name": ["MODEL", "LATENT"], "name": "ReferenceOnlySimple",
+                        "display_name": "ReferenceOnlySimple", "description": "",
+                        "python_module": "custom_nodes.ComfyUI_experiments",
+                        "category": "custom_node_experiments", "output_node": false}})
+                } else {
+                    json!({})
+                };
+                Reply::json(200, &info)
+            }
+            ("GET", "/queue") => {
+                let jobs = jobs.lock().unwrap();
+                // A job is running until its second history poll.
+                let running = |j: &&Job| j.cue.as_deref() == Some("never") || j.polls < 2;
+                let running: Vec<&Value> = jobs.values().filter(running).map(|j| &j.item).collect();
+                Reply::json(200, &json!({"queue_running": running, "queue_pending": []}))
+            }
+            ("GET", "/history") => {
+                let jobs = jobs.lock().unwrap();
+                let done: serde_json::Map<String, Value> = jobs
+                    .iter()
+                    .filter(|(_, j)| j.cue.as_deref() != Some("never") && j.polls >= 2)
+                    .map(|(id, j)| (id.clone(), json!({"prompt": j.item, "outputs": {}, "status": {"status_str": "success", "completed": true, "messages": []}})))
+                    .collect();
+                Reply::json(200, &Value::Object(done))
+            }
             ("POST", "/upload/image") => {
                 let content_type = req.header("content-type").unwrap_or_default();
                 let Some(boundary) = content_type.split("boundary=").nth(1) else {
@@ -551,16 +776,27 @@ pub fn fake_comfyui() -> Loopback {
                 let latent = graph
                     .as_object()
                     .and_then(|nodes| {
-                        nodes
-                            .values()
-                            .find(|n| n["class_type"] == "EmptyLatentImage")
+                        nodes.values().find(|n| {
+                            n["class_type"] == "EmptyLatentImage" || n["class_type"] == "ImageScale"
+                        })
                     })
                     .map(|n| n["inputs"].clone())
                     .unwrap_or(json!({}));
-                let id = format!(
+                let generated = format!(
                     "7b8c1e2a-0000-4000-8000-{:012}",
                     next.fetch_add(1, Ordering::SeqCst)
                 );
+                let id = match body["prompt_id"].as_str() {
+                    Some(id) if takes_prompt_id => id.to_string(),
+                    _ => generated,
+                };
+                let mut extra = body["extra_data"].clone();
+                if extra.is_null() {
+                    extra = json!({});
+                }
+                if let Some(client) = body.get("client_id") {
+                    extra["client_id"] = client.clone();
+                }
                 jobs.lock().unwrap().insert(
                     id.clone(),
                     Job {
@@ -568,6 +804,7 @@ pub fn fake_comfyui() -> Loopback {
                         height: latent["height"].as_u64().unwrap_or(512) as u32,
                         polls: 0,
                         cue: req.cue.clone(),
+                        item: json!([3, id, graph, extra, ["10"]]),
                     },
                 );
                 Reply::json(

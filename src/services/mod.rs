@@ -75,15 +75,44 @@ pub fn shared_limiter(config: &ServiceConfig) -> Arc<Limiter> {
         .clone()
 }
 
+/// A slot for what an adapter learns about its server once (the models it
+/// has, the nodes it offers), shared by every adapter of the same service in
+/// this process: keyed by name, address and [`ServiceConfig::identity`], so a
+/// run checks once, not once per item, and a changed table checks again.
+pub(crate) fn shared_once<T: Send + 'static>(config: &ServiceConfig) -> Arc<Mutex<Option<T>>> {
+    type Slots = HashMap<(String, std::any::TypeId), Box<dyn std::any::Any + Send>>;
+    static SLOTS: OnceLock<Mutex<Slots>> = OnceLock::new();
+    let key = format!(
+        "{}\u{0}{}\u{0}{}",
+        config.name,
+        config.backend.url().unwrap_or(""),
+        config.identity()
+    );
+    let mut slots = SLOTS
+        .get_or_init(Mutex::default)
+        .lock()
+        .unwrap_or_else(PoisonError::into_inner);
+    slots
+        .entry((key, std::any::TypeId::of::<T>()))
+        .or_insert_with(|| Box::new(Arc::new(Mutex::new(None::<T>))))
+        .downcast_ref::<Arc<Mutex<Option<T>>>>()
+        .expect("slots are keyed by type")
+        .clone()
+}
+
 /// A network client for `config` sharing the service's process-wide limiter.
 fn client(config: &ServiceConfig, url: &str) -> Result<HttpClient, ServiceError> {
-    Ok(HttpClient::new(
+    let client = HttpClient::new(
         &config.name,
         url,
         &config.transport,
         config.backend.api_key_env(),
     )?
-    .with_limiter(shared_limiter(config)))
+    .with_limiter(shared_limiter(config));
+    Ok(match config.backend.basic_auth_env() {
+        Some(var) => client.with_basic_auth(var),
+        None => client,
+    })
 }
 
 /// The diffusion backend of a network protocol (`a1111`, `comfyui`).
@@ -93,10 +122,12 @@ fn client(config: &ServiceConfig, url: &str) -> Result<HttpClient, ServiceError>
 pub fn connect_diffusion(config: &ServiceConfig) -> Result<Box<dyn Diffusion>, ServiceError> {
     config.check_role(ServiceRole::Diffusion)?;
     match &config.backend {
-        BackendConfig::A1111(c) => Ok(Box::new(A1111::with_client(c, client(config, &c.url)?))),
-        BackendConfig::Comfyui(c) => {
-            Ok(Box::new(ComfyUi::with_client(c, client(config, &c.url)?)?))
-        }
+        BackendConfig::A1111(c) => Ok(Box::new(A1111::shared(config, c, client(config, &c.url)?))),
+        BackendConfig::Comfyui(c) => Ok(Box::new(ComfyUi::shared(
+            config,
+            c,
+            client(config, &c.url)?,
+        )?)),
         _ => Err(offline_here(config)),
     }
 }

@@ -684,7 +684,10 @@ mod tests {
     #[test]
     fn a_failing_service_names_the_view_and_the_service() {
         let server = fake_a1111();
-        server.inject([crate::services::loopback::Fault::Cue("wrong-size".into())]);
+        server.inject_at(
+            "/sdapi/v1/txt2img",
+            [crate::services::loopback::Fault::Cue("wrong-size".into())],
+        );
         let table = json!({"protocol": "a1111", "url": server.url()});
         let (_dir, result) = run_with(table, &ReferencesParams::default());
         let err = result.unwrap_err();
@@ -705,7 +708,7 @@ mod tests {
         };
         let (_dir, result) = run_with(table, &params);
         result.unwrap();
-        let front = server.requests()[0].json();
+        let front = server.requests_to("/sdapi/v1/txt2img")[0].json();
         let units = front["alwayson_scripts"]["controlnet"]["args"]
             .as_array()
             .unwrap();

@@ -125,27 +125,12 @@ fn is_identifier(name: &str) -> bool {
 fn suggest<'a>(name: &str, candidates: impl IntoIterator<Item = &'a str>) -> String {
     let best = candidates
         .into_iter()
-        .map(|c| (edit_distance(name, c), c))
+        .map(|c| (crate::util::edit_distance(name, c), c))
         .min();
     match best {
         Some((d, c)) if d <= 2.max(name.len() / 3) => format!("; did you mean `{c}`?"),
         _ => String::new(),
     }
-}
-
-fn edit_distance(a: &str, b: &str) -> usize {
-    let b: Vec<char> = b.chars().collect();
-    let mut row: Vec<usize> = (0..=b.len()).collect();
-    for (i, ca) in a.chars().enumerate() {
-        let mut prev = row[0];
-        row[0] = i + 1;
-        for (j, cb) in b.iter().enumerate() {
-            let cur = row[j + 1];
-            row[j + 1] = (prev + usize::from(ca != *cb)).min(row[j] + 1).min(cur + 1);
-            prev = cur;
-        }
-    }
-    row[b.len()]
 }
 
 pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErrors> {

@@ -4,7 +4,11 @@
 //! The server records every request (path, `Authorization` header, JSON body)
 //! and answers through a closure, so a test decides per request whether to
 //! answer with an image, an error that echoes the caller's key, or a body from
-//! the corpus of bad replies.
+//! the corpus of bad replies. The lists `references.generate` reads before its
+//! first call (`GET /sdapi/v1/sd-models`, `/controlnet/model_list`,
+//! `/controlnet/module_list`) are answered as a real web UI with the
+//! ControlNet extension answers them, and recorded in
+//! [`FakeA1111::lists_seen`] rather than [`FakeA1111::seen`].
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -26,6 +30,7 @@ pub type Answer = (u16, &'static str, Vec<u8>);
 pub struct FakeA1111 {
     pub url: String,
     seen: Arc<Mutex<Vec<Seen>>>,
+    lists: Arc<Mutex<Vec<String>>>,
     server: Arc<tiny_http::Server>,
     thread: Option<JoinHandle<()>>,
 }
@@ -39,11 +44,18 @@ impl FakeA1111 {
     pub fn start_with_headers(
         reply: impl Fn(&Seen) -> (Answer, Vec<(&'static str, String)>) + Send + 'static,
     ) -> Self {
+        Self::serve(reply)
+    }
+
+    fn serve(
+        reply: impl Fn(&Seen) -> (Answer, Vec<(&'static str, String)>) + Send + 'static,
+    ) -> Self {
         let server = Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
         let url = format!("http://{}", server.server_addr().to_ip().unwrap());
         let seen = Arc::new(Mutex::new(Vec::new()));
+        let lists = Arc::new(Mutex::new(Vec::new()));
         let thread = {
-            let (server, seen) = (server.clone(), seen.clone());
+            let (server, seen, lists) = (server.clone(), seen.clone(), lists.clone());
             std::thread::spawn(move || {
                 for mut request in server.incoming_requests() {
                     let mut body = Vec::new();
@@ -57,8 +69,18 @@ impl FakeA1111 {
                             .map(|h| h.value.to_string()),
                         body: serde_json::from_slice(&body).unwrap_or(serde_json::Value::Null),
                     };
-                    let ((status, content_type, bytes), extra) = reply(&record);
-                    seen.lock().unwrap().push(record);
+                    let listed = list_answer(&record.path);
+                    let ((status, content_type, bytes), extra) = match listed {
+                        Some(body) => {
+                            lists.lock().unwrap().push(record.path.clone());
+                            ((200, "application/json", body.into_bytes()), Vec::new())
+                        }
+                        None => {
+                            let answer = reply(&record);
+                            seen.lock().unwrap().push(record);
+                            answer
+                        }
+                    };
                     let header =
                         tiny_http::Header::from_bytes("Content-Type", content_type).unwrap();
                     let mut response = tiny_http::Response::from_data(bytes)
@@ -75,13 +97,20 @@ impl FakeA1111 {
         Self {
             url,
             seen,
+            lists,
             server,
             thread: Some(thread),
         }
     }
 
+    /// The requests the closure answered.
     pub fn seen(&self) -> Vec<Seen> {
         self.seen.lock().unwrap().clone()
+    }
+
+    /// The paths of the list requests answered by the server itself.
+    pub fn lists_seen(&self) -> Vec<String> {
+        self.lists.lock().unwrap().clone()
     }
 }
 
@@ -113,12 +142,91 @@ pub fn ramp_png(width: u32, height: u32) -> Vec<u8> {
     bytes
 }
 
-/// A successful txt2img answer of the requested size, with `info` as given.
+/// The lists a web UI with the ControlNet extension answers, by path (with
+/// or without a query), as the real ones shape them.
+pub fn list_answer(path: &str) -> Option<String> {
+    let dir = "/home/user/stable-diffusion-webui/models/Stable-diffusion";
+    let path = path.split('?').next().unwrap_or(path);
+    let body = match path {
+        "/sdapi/v1/sd-models" => serde_json::json!([
+            {"title": "v1-5-pruned-emaonly.safetensors [6ce0161689]", "model_name": "v1-5-pruned-emaonly",
+             "hash": "6ce0161689", "sha256": "6ce0161689b3853acaa03779ec93eafe75a02f4ced659bee03f50797806fa2fa",
+             "filename": format!("{dir}/v1-5-pruned-emaonly.safetensors"), "config": null},
+        ]),
+        "/controlnet/model_list" => serde_json::json!({"model_list": [
+            "control_v11e_sd15_shuffle [526bfdae]",
+            "control_v11f1p_sd15_depth [cfd03158]",
+            "control_v11p_sd15_normalbae [316696f1]",
+        ]}),
+        "/controlnet/module_list" => {
+            serde_json::json!({
+                "module_list": ["none", "depth_midas", "normal_bae", "shuffle", "reference_only"],
+                "module_detail": {
+                    "none": {"model_free": false, "sliders": []},
+                    "depth_midas": {"model_free": false, "sliders": []},
+                    "normal_bae": {"model_free": false, "sliders": []},
+                    "shuffle": {"model_free": false, "sliders": []},
+                    "reference_only": {"model_free": true, "sliders": []},
+                },
+            })
+        }
+        _ => return None,
+    };
+    Some(body.to_string())
+}
+
+/// The web UI's `info` for a txt2img request that ran `v1-5-pruned-emaonly`
+/// with every ControlNet unit of the request: `ControlNet N` entries in
+/// `extra_generation_params`, as the extension writes them.
+pub fn a1111_info(seen: &Seen) -> serde_json::Value {
+    let units = seen.body["alwayson_scripts"]["controlnet"]["args"]
+        .as_array()
+        .cloned()
+        .unwrap_or_default();
+    let mut params = serde_json::Map::new();
+    for (i, unit) in units.iter().enumerate() {
+        params.insert(
+            format!("ControlNet {i}"),
+            serde_json::json!(format!(
+                "Module: {}, Model: {}, Weight: {}, Resize Mode: {}, Processor Res: 512, Threshold A: 0.5, \
+                 Threshold B: 0.5, Guidance Start: {}, Guidance End: {}, Pixel Perfect: False, Control Mode: {}",
+                unit["module"].as_str().unwrap_or(""),
+                unit["model"].as_str().unwrap_or(""),
+                unit["weight"],
+                unit["resize_mode"].as_str().unwrap_or(""),
+                unit["guidance_start"],
+                unit["guidance_end"],
+                unit["control_mode"].as_str().unwrap_or(""),
+            )),
+        );
+    }
+    serde_json::json!({
+        "prompt": seen.body["prompt"], "seed": seen.body["seed"],
+        "width": seen.body["width"], "height": seen.body["height"],
+        "sampler_name": seen.body["sampler_name"], "steps": seen.body["steps"],
+        "sd_model_name": "v1-5-pruned-emaonly", "sd_model_hash": "6ce0161689",
+        "extra_generation_params": params, "index_of_first_image": 0,
+        "version": "v1.10.1",
+    })
+}
+
+/// A successful txt2img answer of the requested size: the image, one detect
+/// map per ControlNet unit, and [`a1111_info`] with the fields of `info`
+/// set over it.
 pub fn image_answer(seen: &Seen, info: &serde_json::Value) -> Answer {
     let width = seen.body["width"].as_u64().unwrap_or(64) as u32;
     let height = seen.body["height"].as_u64().unwrap_or(64) as u32;
     let image = base64::engine::general_purpose::STANDARD.encode(ramp_png(width, height));
-    let body = serde_json::json!({"images": [image], "info": info.to_string()});
+    let units = seen.body["alwayson_scripts"]["controlnet"]["args"]
+        .as_array()
+        .map_or(0, Vec::len);
+    let mut images = vec![image.clone()];
+    images.extend(std::iter::repeat_n(image, units));
+    let mut full = a1111_info(seen);
+    if let (Some(full), Some(given)) = (full.as_object_mut(), info.as_object()) {
+        full.extend(given.clone());
+    }
+    let body = serde_json::json!({"images": images, "info": full.to_string()});
     (200, "application/json", body.to_string().into_bytes())
 }
 

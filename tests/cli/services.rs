@@ -2,63 +2,35 @@
 //! A1111 server on loopback with an API key. The key must appear nowhere the
 //! run writes (cache, out folder, ledger, stdout, stderr), even when the
 //! server echoes it in an error; a rerun is cached; switching the service's
-//! protocol changes the key.
+//! protocol changes the key. A 200 that did not do what was asked (another
+//! model, ControlNet units that did not run) fails the stage and leaves
+//! nothing in the cache; a wrong ControlNet model fails before any image.
 
 use std::path::Path;
 
-use base64::Engine as _;
-use base64::engine::general_purpose::STANDARD;
-
+use crate::fake_a1111::{FakeA1111, image_answer};
 use crate::support::{Project, sweethome3d, tree};
 
 const SECRET: &str = "sk-texpro-test-SECRET-5f1e9a77c0d2";
 const KEY_VAR: &str = "TEXPRO_TEST_DIFFUSION_KEY";
 
-/// A one-shot A1111 stand-in: answers a ramp of the requested size, except
-/// for prompts containing `REJECT`, which get a 401 that echoes the key it
-/// was sent (as careless servers do).
-fn a1111_server() -> (
-    String,
-    std::thread::JoinHandle<()>,
-    std::sync::Arc<tiny_http::Server>,
-) {
-    let server = std::sync::Arc::new(tiny_http::Server::http("127.0.0.1:0").unwrap());
-    let url = format!("http://{}", server.server_addr().to_ip().unwrap());
-    let handle = {
-        let server = server.clone();
-        std::thread::spawn(move || {
-            for mut request in server.incoming_requests() {
-                let auth = request
-                    .headers()
-                    .iter()
-                    .find(|h| h.field.equiv("Authorization"))
-                    .map(|h| h.value.to_string())
-                    .unwrap_or_default();
-                let mut body = String::new();
-                request.as_reader().read_to_string(&mut body).unwrap();
-                let json: serde_json::Value = serde_json::from_str(&body).unwrap_or_default();
-                let response = if json["prompt"].as_str().unwrap_or("").contains("REJECT") {
-                    tiny_http::Response::from_string(format!(
-                        "{{\"detail\": \"invalid credentials: {auth}\"}}"
-                    ))
-                    .with_status_code(401)
-                } else {
-                    let (w, h) = (
-                        json["width"].as_u64().unwrap() as u32,
-                        json["height"].as_u64().unwrap() as u32,
-                    );
-                    let image =
-                        image::RgbImage::from_fn(w, h, |x, y| image::Rgb([x as u8, y as u8, 99]));
-                    let mut png = std::io::Cursor::new(Vec::new());
-                    image.write_to(&mut png, image::ImageFormat::Png).unwrap();
-                    let answer = serde_json::json!({"images": [STANDARD.encode(png.into_inner())], "info": "{}"});
-                    tiny_http::Response::from_string(answer.to_string()).with_status_code(200)
-                };
-                let _ = request.respond(response);
-            }
-        })
-    };
-    (url, handle, server)
+/// An A1111 stand-in: answers the lists as the web UI does, and a ramp of
+/// the requested size with its detect maps and `info`, except for prompts
+/// containing `REJECT`, which get a 401 that echoes the key it was sent (as
+/// careless servers do).
+fn a1111_server() -> FakeA1111 {
+    FakeA1111::start(|seen| {
+        if seen.body["prompt"]
+            .as_str()
+            .unwrap_or("")
+            .contains("REJECT")
+        {
+            let auth = seen.authorization.clone().unwrap_or_default();
+            let body = format!("{{\"detail\": \"invalid credentials: {auth}\"}}");
+            return (401, "application/json", body.into_bytes());
+        }
+        image_answer(seen, &serde_json::json!({}))
+    })
 }
 
 /// `views.select`'s outputs for two views, written by a `command` stage.
@@ -106,7 +78,7 @@ path = "items.jsonl"
 [services.diffusion]
 protocol = "a1111"
 url = "{url}"
-checkpoint = "sd15.safetensors"
+checkpoint = "v1-5-pruned-emaonly.safetensors"
 api_key_env = "{KEY_VAR}"
 max_retries = 0
 
@@ -146,9 +118,9 @@ fn assert_no_secret(dir: &Path, what: &str) {
 #[test]
 fn the_api_key_never_reaches_the_cache_the_outputs_or_the_logs() {
     let project = Project::new();
-    let (url, _thread, _server) = a1111_server();
+    let server = a1111_server();
     write_views(&project);
-    workflow(&project, &url);
+    workflow(&project, &server.url);
 
     let run = project
         .command(&["run", "wf.toml", "--json"])
@@ -357,4 +329,117 @@ inputs = { selection = "views.selection", views = "views.views", references = "r
         "{}",
         plan.stdout()
     );
+}
+
+/// One item, one view, against `server`, naming a checkpoint the stand-in has.
+fn checked_project(server: &FakeA1111) -> Project {
+    let project = Project::new();
+    crate::fake_a1111::write_views(&project.path("fixture"), None);
+    project.file(
+        "items.jsonl",
+        "{\"id\": \"chair\", \"prompt\": \"a chair\"}\n",
+    );
+    let wf = crate::fake_a1111::references_workflow(&project.path("fixture"), &server.url, None)
+        .replace(
+            "max_retries = 0",
+            "checkpoint = \"v1-5-pruned-emaonly.safetensors\"\nmax_retries = 0",
+        );
+    project.file("wf.toml", &wf);
+    project
+}
+
+/// Whether the cache holds an entry for the `references` stage of `chair`.
+fn references_cached(project: &Project) -> bool {
+    let plan = project.run(&["plan", "wf.toml"]).success();
+    plan.stdout().contains("cached  chair / references")
+}
+
+#[test]
+fn an_unconditioned_200_fails_the_stage_and_caches_nothing() {
+    // The web UI's answer when it silently used another model and the
+    // ControlNet extension failed: an image of the right size, no detect maps.
+    let server = FakeA1111::start(|seen| {
+        let (status, kind, body) = image_answer(
+            seen,
+            &serde_json::json!({"sd_model_name": "sd_xl_base_1.0", "sd_model_hash": "31e35c80fc"}),
+        );
+        let mut body: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        body["images"].as_array_mut().unwrap().truncate(1);
+        (status, kind, body.to_string().into_bytes())
+    });
+    let project = checked_project(&server);
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    assert_eq!(run.code(), 1, "{}", run.stderr());
+    let summary = run.summary();
+    let error = summary["failures"][0]["error"].as_str().unwrap();
+    assert!(
+        error.contains("view 0: service `diffusion`: `POST")
+            && error.contains("/sdapi/v1/txt2img` answered, but it ran checkpoint `sd_xl_base_1.0` (hash `31e35c80fc`), not the configured `v1-5-pruned-emaonly.safetensors`")
+            && error.contains("the image is discarded"),
+        "{error}"
+    );
+    assert!(!references_cached(&project), "nothing was cached");
+
+    // The right model, but the units did not run (a ControlNet model of
+    // another SD version): the same, for the detect maps.
+    let server = FakeA1111::start(|seen| {
+        let (status, kind, body) = image_answer(seen, &serde_json::json!({}));
+        let mut body: serde_json::Value = serde_json::from_slice(&body).unwrap();
+        body["images"].as_array_mut().unwrap().truncate(1);
+        (status, kind, body.to_string().into_bytes())
+    });
+    let project = checked_project(&server);
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    let error = run.summary()["failures"][0]["error"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(
+        error.contains("answered, but 0 of its 1 ControlNet unit(s) ran"),
+        "{error}"
+    );
+    assert!(!references_cached(&project));
+
+    // A faithful answer is cached.
+    let good = FakeA1111::start(|seen| image_answer(seen, &serde_json::json!({})));
+    let project = checked_project(&good);
+    project.run(&["run", "wf.toml", "--json"]).success();
+    assert!(references_cached(&project));
+    assert_eq!(
+        good.lists_seen(),
+        [
+            "/sdapi/v1/sd-models",
+            "/controlnet/module_list",
+            "/controlnet/model_list"
+        ],
+        "checked before the first call"
+    );
+}
+
+#[test]
+fn a_wrong_controlnet_model_fails_before_any_generation() {
+    let server = FakeA1111::start(|seen| image_answer(seen, &serde_json::json!({})));
+    let project = checked_project(&server);
+    let wf = std::fs::read_to_string(project.path("wf.toml")).unwrap();
+    project.file(
+        "wf.toml",
+        &format!("{wf}\n[services.diffusion.normal]\nmodel = \"control_v11p_sd21_normalbae\"\n"),
+    );
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    assert_eq!(run.code(), 1, "{}", run.stderr());
+    let error = run.summary()["failures"][0]["error"]
+        .as_str()
+        .unwrap()
+        .to_string();
+    assert!(
+        error.contains("service `diffusion`: ControlNet model of unit `normal` (module `none`) `control_v11p_sd21_normalbae` is not on the server")
+            && error.contains("closest: `control_v11p_sd15_normalbae [316696f1]`"),
+        "{error}"
+    );
+    assert!(
+        server.seen().is_empty(),
+        "no txt2img was sent: {:?}",
+        server.seen()
+    );
+    assert!(!references_cached(&project));
 }
