@@ -701,6 +701,45 @@ mod tests {
         (client, slept)
     }
 
+    /// An echo server whose next answer stalls for `stall_ms`, and a client
+    /// that gives up after `timeout_s`.
+    fn stalled(
+        stall_ms: u64,
+        timeout_s: f64,
+    ) -> (Loopback, HttpClient, Arc<Mutex<Vec<Duration>>>, Transport) {
+        let server = echo();
+        server.inject([Fault::Stall(Duration::from_millis(stall_ms))]);
+        let transport = Transport {
+            request_timeout_s: timeout_s,
+            ..fast_transport()
+        };
+        let (client, slept) = client(&server, &transport);
+        (server, client, slept, transport)
+    }
+
+    /// A client of a port nobody listens on (a listener bound, then
+    /// dropped), counting its sleeps.
+    fn refused_client() -> (HttpClient, Arc<AtomicUsize>) {
+        let port = std::net::TcpListener::bind("127.0.0.1:0")
+            .unwrap()
+            .local_addr()
+            .unwrap()
+            .port();
+        let slept = Arc::new(AtomicUsize::new(0));
+        let count = slept.clone();
+        let client = HttpClient::new(
+            "svc",
+            &format!("http://127.0.0.1:{port}"),
+            &fast_transport(),
+            None,
+        )
+        .unwrap()
+        .with_sleeper(Arc::new(move |_| {
+            count.fetch_add(1, Ordering::SeqCst);
+        }));
+        (client, slept)
+    }
+
     fn echo() -> Loopback {
         Loopback::start(|req| {
             Reply::json(
@@ -822,13 +861,7 @@ mod tests {
 
     #[test]
     fn a_stalled_server_times_out_then_recovers() {
-        let server = echo();
-        server.inject([Fault::Stall(Duration::from_millis(900))]);
-        let transport = Transport {
-            request_timeout_s: 0.25,
-            ..fast_transport()
-        };
-        let (client, _) = client(&server, &transport);
+        let (server, client, _, transport) = stalled(900, 0.25);
         client.get_json("/s").unwrap();
         assert_eq!(server.requests().len(), 2);
 
@@ -870,24 +903,7 @@ mod tests {
 
     #[test]
     fn connection_refused_is_retried_to_the_bound() {
-        // Bind then drop a listener to get a port nobody listens on.
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let slept = Arc::new(AtomicUsize::new(0));
-        let count = slept.clone();
-        let client = HttpClient::new(
-            "svc",
-            &format!("http://127.0.0.1:{port}"),
-            &fast_transport(),
-            None,
-        )
-        .unwrap()
-        .with_sleeper(Arc::new(move |_| {
-            count.fetch_add(1, Ordering::SeqCst);
-        }));
+        let (client, slept) = refused_client();
         let err = client.get_json("/").unwrap_err();
         assert_eq!(err.class(), "connect", "{err}");
         assert!(err.to_string().contains("4 attempt(s)"), "{err}");
@@ -1000,13 +1016,7 @@ mod tests {
 
     #[test]
     fn a_job_that_timed_out_after_sending_is_not_sent_again() {
-        let server = echo();
-        server.inject([Fault::Stall(Duration::from_millis(800))]);
-        let transport = Transport {
-            request_timeout_s: 0.2,
-            ..fast_transport()
-        };
-        let (client, slept) = client(&server, &transport);
+        let (server, client, slept, _) = stalled(800, 0.2);
         let err = client
             .post_job("/sdapi/v1/txt2img", &serde_json::json!({"a": 1}), None)
             .unwrap_err();
@@ -1030,19 +1040,7 @@ mod tests {
 
     #[test]
     fn a_job_is_retried_when_nothing_was_sent_and_5xx_at_most_once() {
-        let port = std::net::TcpListener::bind("127.0.0.1:0")
-            .unwrap()
-            .local_addr()
-            .unwrap()
-            .port();
-        let client = HttpClient::new(
-            "svc",
-            &format!("http://127.0.0.1:{port}"),
-            &fast_transport(),
-            None,
-        )
-        .unwrap()
-        .with_sleeper(Arc::new(|_| {}));
+        let (client, _) = refused_client();
         let err = client
             .post_job("/x", &serde_json::json!({}), None)
             .unwrap_err();
@@ -1080,13 +1078,7 @@ mod tests {
 
     #[test]
     fn a_lost_job_is_looked_up_before_it_is_sent_again() {
-        let server = echo();
-        server.inject([Fault::Stall(Duration::from_millis(800))]);
-        let transport = Transport {
-            request_timeout_s: 0.2,
-            ..fast_transport()
-        };
-        let (client, _) = client(&server, &transport);
+        let (server, client, _, _) = stalled(800, 0.2);
         let lookups = AtomicUsize::new(0);
         let found = || {
             lookups.fetch_add(1, Ordering::SeqCst);

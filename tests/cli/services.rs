@@ -348,6 +348,28 @@ fn checked_project(server: &FakeA1111) -> Project {
     project
 }
 
+/// [`image_answer`] with `info` over the web UI's, without the detect maps:
+/// what the web UI answers when the ControlNet units failed.
+fn without_detect_maps(
+    seen: &crate::fake_a1111::Seen,
+    info: serde_json::Value,
+) -> crate::fake_a1111::Answer {
+    let (status, kind, body) = image_answer(seen, &info);
+    let mut body: serde_json::Value = serde_json::from_slice(&body).unwrap();
+    body["images"].as_array_mut().unwrap().truncate(1);
+    (status, kind, body.to_string().into_bytes())
+}
+
+/// Runs the workflow, which must fail; the one failure's error.
+fn failed_run(project: &Project) -> String {
+    let run = project.run(&["run", "wf.toml", "--json"]);
+    assert_eq!(run.code(), 1, "{}", run.stderr());
+    run.summary()["failures"][0]["error"]
+        .as_str()
+        .unwrap()
+        .to_string()
+}
+
 /// Whether the cache holds an entry for the `references` stage of `chair`.
 fn references_cached(project: &Project) -> bool {
     let plan = project.run(&["plan", "wf.toml"]).success();
@@ -359,19 +381,13 @@ fn an_unconditioned_200_fails_the_stage_and_caches_nothing() {
     // The web UI's answer when it silently used another model and the
     // ControlNet extension failed: an image of the right size, no detect maps.
     let server = FakeA1111::start(|seen| {
-        let (status, kind, body) = image_answer(
+        without_detect_maps(
             seen,
-            &serde_json::json!({"sd_model_name": "sd_xl_base_1.0", "sd_model_hash": "31e35c80fc"}),
-        );
-        let mut body: serde_json::Value = serde_json::from_slice(&body).unwrap();
-        body["images"].as_array_mut().unwrap().truncate(1);
-        (status, kind, body.to_string().into_bytes())
+            serde_json::json!({"sd_model_name": "sd_xl_base_1.0", "sd_model_hash": "31e35c80fc"}),
+        )
     });
     let project = checked_project(&server);
-    let run = project.run(&["run", "wf.toml", "--json"]);
-    assert_eq!(run.code(), 1, "{}", run.stderr());
-    let summary = run.summary();
-    let error = summary["failures"][0]["error"].as_str().unwrap();
+    let error = failed_run(&project);
     assert!(
         error.contains("view 0: service `diffusion`: `POST")
             && error.contains("/sdapi/v1/txt2img` answered, but it ran checkpoint `sd_xl_base_1.0` (hash `31e35c80fc`), not the configured `v1-5-pruned-emaonly.safetensors`")
@@ -382,18 +398,9 @@ fn an_unconditioned_200_fails_the_stage_and_caches_nothing() {
 
     // The right model, but the units did not run (a ControlNet model of
     // another SD version): the same, for the detect maps.
-    let server = FakeA1111::start(|seen| {
-        let (status, kind, body) = image_answer(seen, &serde_json::json!({}));
-        let mut body: serde_json::Value = serde_json::from_slice(&body).unwrap();
-        body["images"].as_array_mut().unwrap().truncate(1);
-        (status, kind, body.to_string().into_bytes())
-    });
+    let server = FakeA1111::start(|seen| without_detect_maps(seen, serde_json::json!({})));
     let project = checked_project(&server);
-    let run = project.run(&["run", "wf.toml", "--json"]);
-    let error = run.summary()["failures"][0]["error"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let error = failed_run(&project);
     assert!(
         error.contains("answered, but 0 of its 1 ControlNet unit(s) ran"),
         "{error}"
@@ -425,12 +432,7 @@ fn a_wrong_controlnet_model_fails_before_any_generation() {
         "wf.toml",
         &format!("{wf}\n[services.diffusion.normal]\nmodel = \"control_v11p_sd21_normalbae\"\n"),
     );
-    let run = project.run(&["run", "wf.toml", "--json"]);
-    assert_eq!(run.code(), 1, "{}", run.stderr());
-    let error = run.summary()["failures"][0]["error"]
-        .as_str()
-        .unwrap()
-        .to_string();
+    let error = failed_run(&project);
     assert!(
         error.contains("service `diffusion`: ControlNet model of unit `normal` (module `none`) `control_v11p_sd21_normalbae` is not on the server")
             && error.contains("closest: `control_v11p_sd15_normalbae [316696f1]`"),
