@@ -445,3 +445,35 @@ fn a_wrong_controlnet_model_fails_before_any_generation() {
     );
     assert!(!references_cached(&project));
 }
+
+/// A txt2img that reached the server keeps running there: after a timeout it
+/// is not sent again (a retry would queue the same GPU work twice).
+#[test]
+fn a_timed_out_txt2img_is_not_sent_twice() {
+    let server = FakeA1111::start(|seen| {
+        std::thread::sleep(std::time::Duration::from_millis(1500));
+        image_answer(seen, &serde_json::json!({}))
+    });
+    let project = checked_project(&server);
+    let wf = std::fs::read_to_string(project.path("wf.toml"))
+        .unwrap()
+        .replace(
+            "max_retries = 0\nrequest_timeout_s = 20",
+            "max_retries = 3\nrequest_timeout_s = 0.5",
+        );
+    project.file("wf.toml", &wf);
+    let error = failed_run(&project);
+    assert!(
+        error.contains("gave no answer within 0.5 s after the request was sent; the server may still be generating, so it was not sent again"),
+        "{error}"
+    );
+    // The server answers one request at a time: wait for the stalled one.
+    std::thread::sleep(std::time::Duration::from_millis(1200));
+    let sent: Vec<String> = server.seen().into_iter().map(|s| s.path).collect();
+    assert_eq!(
+        sent,
+        ["/sdapi/v1/txt2img"],
+        "sent once, though max_retries = 3"
+    );
+    assert!(!references_cached(&project));
+}
