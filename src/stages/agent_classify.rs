@@ -6,8 +6,8 @@
 //! Inputs: `masks` (`masks.align`'s masks and index), `references` (the
 //! reference of each selected view, found as in `materials.match`), and,
 //! optionally, `exemplars` (the rendered library, for the fallback vote) and
-//! `truth` (the synthetic ground truth, which the `mock` agent's `oracle` mode
-//! reads). The item's object name comes from its `object` field (see
+//! `truth` (the synthetic ground truth, which only the `mock` agent's `oracle`
+//! mode reads; real references' `null` is ignored otherwise). The item's object name comes from its `object` field (see
 //! `object_field`), else from its id.
 //!
 //! The service is `openai-chat` (one conversation per part: the rendered
@@ -148,24 +148,23 @@ fn chat_messages(turns: &[Turn], image: &[u8]) -> Vec<ChatMessage> {
         .collect()
 }
 
-/// The ground-truth category of each part, from a synthetic ground truth.
-fn truth_categories(path: Option<&Path>) -> Result<Vec<(String, String)>, StageError> {
-    let Some(path) = path else {
-        return Ok(Vec::new());
-    };
-    let text = std::fs::read_to_string(path).map_err(|e| {
+/// The ground-truth category of each part, which only the `mock` agent's
+/// `oracle` mode reads. Real references have no ground truth (`references.truth`
+/// is `null`), so asking for it there is the caller's error, named as such.
+fn truth_categories(path: Option<&Path>, item: &str) -> Result<Vec<(String, String)>, StageError> {
+    let missing = |why: &str| {
         StageError::input(format!(
-            "cannot read ground truth `{}`: {e}",
-            path.display()
+            "item `{item}`: the mock agent's `oracle` mode needs the synthetic ground truth, but {why}; use a `synthetic` diffusion service, or the mock's `heuristic` mode or a real agent"
         ))
+    };
+    let Some(path) = path else {
+        return Err(missing(
+            "input `truth` is not wired (wire `truth = \"references.truth\"`)",
+        ));
+    };
+    let truth = super::references_generate::read_truth(path)?.ok_or_else(|| {
+        missing("`truth` is `null`: the references came from a real diffusion service")
     })?;
-    let truth: crate::services::synthetic::GroundTruth =
-        serde_json::from_str(&text).map_err(|e| {
-            StageError::input(format!(
-                "`{}` is not a synthetic ground truth: {e}",
-                path.display()
-            ))
-        })?;
     Ok(truth
         .parts
         .into_iter()
@@ -253,14 +252,14 @@ impl StageKind for AgentClassify {
             .input_opt("exemplars")
             .map(shared_exemplars)
             .transpose()?;
-        let truth = truth_categories(ctx.input_opt("truth"))?;
         let (backend, protocol) = backend(ctx.service)?;
-        if matches!(backend, Backend::Mock(MockMode::Oracle, _)) && ctx.input_opt("truth").is_none()
-        {
-            return Err(StageError::input(
-                "the mock agent's `oracle` mode needs the synthetic ground truth: wire input `truth`",
-            ));
-        }
+        // Only the oracle reads the truth: with real references it is `null`.
+        let truth = match backend {
+            Backend::Mock(MockMode::Oracle, _) => {
+                truth_categories(ctx.input_opt("truth"), ctx.item_id())?
+            }
+            _ => Vec::new(),
+        };
         let categories = Categories::new(&params.categories);
         let object = ctx
             .item
@@ -537,12 +536,20 @@ mod tests {
     }
 
     fn run(f: &Fixture, service: serde_json::Value, with_exemplars: bool) -> serde_json::Value {
+        try_run(f, service, with_exemplars, Some(&f.truth)).unwrap()
+    }
+
+    fn try_run(
+        f: &Fixture,
+        service: serde_json::Value,
+        with_exemplars: bool,
+        truth: Option<&Path>,
+    ) -> Result<serde_json::Value, StageError> {
         let handle = ServiceHandle::new("agent", service);
-        let mut inputs: Vec<(&str, &Path)> = vec![
-            ("masks", &f.masks),
-            ("references", &f.refs),
-            ("truth", &f.truth),
-        ];
+        let mut inputs: Vec<(&str, &Path)> = vec![("masks", &f.masks), ("references", &f.refs)];
+        if let Some(truth) = truth {
+            inputs.push(("truth", truth));
+        }
         if with_exemplars {
             inputs.push(("exemplars", &f.exemplars));
         }
@@ -556,9 +563,8 @@ mod tests {
             ],
             ..Default::default()
         };
-        run_stage::<AgentClassify>(&params, &inputs, &f.staging, Some(&item), Some(&handle))
-            .unwrap();
-        serde_json::from_slice(&std::fs::read(f.staging.join("answers")).unwrap()).unwrap()
+        run_stage::<AgentClassify>(&params, &inputs, &f.staging, Some(&item), Some(&handle))?;
+        Ok(serde_json::from_slice(&std::fs::read(f.staging.join("answers")).unwrap()).unwrap())
     }
 
     /// The digest of `prompts/material_agent.md` that `AgentClassify::VERSION`
@@ -632,5 +638,35 @@ mod tests {
         // Three visible parts, each asked twice.
         assert_eq!(server.requests_to("/v1/chat/completions").len(), 6);
         assert_eq!(seat["categories"][0], "fabric", "{seat:#}");
+    }
+
+    /// Real references have no ground truth: `references.truth` is `null`.
+    /// Only the oracle needs one; every other backend ignores it.
+    #[test]
+    fn a_null_truth_is_ignored_unless_the_oracle_needs_it() {
+        let f = fixture();
+        let null = f.staging.parent().unwrap().join("null_truth.json");
+        std::fs::write(&null, "null").unwrap();
+        let server = fake_openai("{\"part\": \"seat\", \"categories\": [\"fabric\"]}");
+        let chat = json!({"protocol": "openai-chat", "url": format!("{}/v1", server.url()), "model": "m", "max_retries": 0});
+        let out = try_run(&f, chat, false, Some(&null)).unwrap();
+        assert_eq!(out["parts"][0]["categories"], json!(["fabric"]), "{out:#}");
+        let heuristic = json!({"protocol": "mock", "mode": "heuristic"});
+        let out = try_run(&f, heuristic, false, Some(&null)).unwrap();
+        assert_eq!(out["parts"][0]["source"], "agent", "{out:#}");
+
+        let oracle = json!({"protocol": "mock", "mode": "oracle"});
+        let err = try_run(&f, oracle.clone(), false, Some(&null)).unwrap_err();
+        assert!(
+            err.message.contains("item `chair-1`")
+                && err
+                    .message
+                    .contains("`oracle` mode needs the synthetic ground truth")
+                && err.message.contains("real diffusion service"),
+            "{}",
+            err.message
+        );
+        let err = try_run(&f, oracle, false, None).unwrap_err();
+        assert!(err.message.contains("not wired"), "{}", err.message);
     }
 }

@@ -21,9 +21,11 @@ use source::{Node, Value};
 /// Overrides from the command line.
 #[derive(Debug, Clone, Default)]
 pub struct Overrides {
-    /// `--set a.b.c=value`, in order.
+    /// `--set a.b.c=value`, in order, after `services`. Setting a stage's
+    /// `kind` or a service's `protocol` to a new value replaces its table.
     pub set: Vec<String>,
-    /// `--service NAME=PROTOCOL`: replaces the service's table by `{ protocol = PROTOCOL }`.
+    /// `--service NAME=PROTOCOL`: replaces the service's table by `{ protocol = PROTOCOL }`
+    /// (applied before `set`).
     pub services: Vec<String>,
 }
 
@@ -298,36 +300,53 @@ fn load_tree(
         err
     })?;
     chain.pop();
+    drop_switched(&mut base, &tree);
     base.merge(tree);
     Ok(base)
 }
 
-fn apply_overrides(tree: &mut Node, overrides: &Overrides) -> Result<(), WorkflowErrors> {
-    let mut errors = Vec::new();
-    for arg in &overrides.set {
-        let Some((path, value)) = arg.split_once('=') else {
-            errors.push(WorkflowError::new(
-                format!("`--set {arg}`: expected `KEY.PATH=VALUE`, e.g. `stage.views.params.threshold=400`"),
-                None,
-            ));
+/// The key that says what a table of each section is: a stage's `kind`, a
+/// service's `protocol`.
+const SWITCH_KEYS: &[(&str, &str)] = &[("stage", "kind"), ("services", "protocol")];
+
+/// Drops each table of `base` that `over` gives another `kind` (a stage) or
+/// `protocol` (a service), so that merging `over` replaces it whole: the old
+/// kind's `service`, `inputs` and `params`, or the old protocol's fields,
+/// mean nothing to the new one. A table that keeps its kind or protocol (or
+/// does not name one) merges key by key as usual.
+fn drop_switched(base: &mut Node, over: &Node) {
+    for (section, key) in SWITCH_KEYS {
+        let (Some(base_section), Some(over_section)) = (base.get_mut(section), over.get(section))
+        else {
             continue;
         };
-        let keys: Vec<&str> = path.split('.').collect();
-        if keys.iter().any(|k| k.is_empty()) {
-            errors.push(WorkflowError::new(
-                format!("`--set {arg}`: `{path}` has an empty key"),
-                None,
-            ));
-            continue;
-        }
-        let node = source::parse_arg_value(&format!("--set {arg}"), value);
-        if let Err(message) = tree.set_path(&keys, node) {
-            errors.push(WorkflowError::new(
-                format!("`--set {arg}`: {message}"),
-                None,
-            ));
+        for (name, table) in over_section.entries() {
+            let Some(new) = table.get(key).and_then(Node::as_str) else {
+                continue;
+            };
+            let old = base_section
+                .get(name)
+                .and_then(|t| t.get(key))
+                .and_then(Node::as_str);
+            if old.is_some_and(|old| old != new) {
+                base_section.remove(name);
+            }
         }
     }
+}
+
+/// `value` at the dotted path `keys`, as a tree of one-entry tables.
+fn nest(keys: &[&str], value: Node) -> Node {
+    keys.iter().rev().fold(value, |inner, key| {
+        let origin = inner.origin.clone();
+        Node::new(Value::Table(vec![((*key).to_string(), inner)]), origin)
+    })
+}
+
+/// Applies `--service` (each replaces its service's table), then `--set` in
+/// order, so `--set services.NAME.FIELD=...` lands on the replaced table.
+fn apply_overrides(tree: &mut Node, overrides: &Overrides) -> Result<(), WorkflowErrors> {
+    let mut errors = Vec::new();
     for arg in &overrides.services {
         let Some((name, protocol)) = arg.split_once('=') else {
             errors.push(WorkflowError::new(
@@ -350,17 +369,36 @@ fn apply_overrides(tree: &mut Node, overrides: &Overrides) -> Result<(), Workflo
                 Node::new(Value::Table(Vec::new()), origin.clone()),
             );
         }
-        if let Some(services) = match &mut tree.value {
-            Value::Table(entries) => entries
-                .iter_mut()
-                .find(|(k, _)| k == "services")
-                .map(|(_, v)| v),
-            _ => None,
-        } {
+        if let Some(services) = tree.get_mut("services") {
             let _ = services.remove(name);
             if let Value::Table(entries) = &mut services.value {
                 entries.push((name.to_string(), table));
             }
+        }
+    }
+    for arg in &overrides.set {
+        let Some((path, value)) = arg.split_once('=') else {
+            errors.push(WorkflowError::new(
+                format!("`--set {arg}`: expected `KEY.PATH=VALUE`, e.g. `stage.views.params.threshold=400`"),
+                None,
+            ));
+            continue;
+        };
+        let keys: Vec<&str> = path.split('.').collect();
+        if keys.iter().any(|k| k.is_empty()) {
+            errors.push(WorkflowError::new(
+                format!("`--set {arg}`: `{path}` has an empty key"),
+                None,
+            ));
+            continue;
+        }
+        let node = source::parse_arg_value(&format!("--set {arg}"), value);
+        drop_switched(tree, &nest(&keys, node.clone()));
+        if let Err(message) = tree.set_path(&keys, node) {
+            errors.push(WorkflowError::new(
+                format!("`--set {arg}`: {message}"),
+                None,
+            ));
         }
     }
     if errors.is_empty() {
@@ -378,3 +416,6 @@ impl ServiceSpec {
         self.parsed.identity()
     }
 }
+
+#[cfg(test)]
+mod tests;

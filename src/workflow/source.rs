@@ -142,6 +142,14 @@ impl Node {
         }
     }
 
+    /// The entry `key` of a table node, mutably.
+    pub fn get_mut(&mut self, key: &str) -> Option<&mut Node> {
+        match &mut self.value {
+            Value::Table(entries) => entries.iter_mut().find(|(k, _)| k == key).map(|(_, v)| v),
+            _ => None,
+        }
+    }
+
     /// Removes and returns the entry `key` of a table node.
     pub fn remove(&mut self, key: &str) -> Option<Node> {
         match &mut self.value {

@@ -98,6 +98,18 @@ fn locate(node: &Node, err: &serde_path_to_error::Error<serde_json::Error>) -> O
     found.origin.clone()
 }
 
+/// The entry of `node` named by the first backquoted name in `message` that is
+/// one of its keys (or a dotted path of keys), so that an error about a field
+/// points at the line that set it, in whichever file of an `extends` chain
+/// (or `--set`) that was, rather than at the table the field was merged into.
+fn named_field<'a>(node: &'a Node, message: &str) -> Option<&'a Node> {
+    message
+        .split('`')
+        .skip(1)
+        .step_by(2)
+        .find_map(|name| name.split('.').try_fold(node, |n, key| n.get(key)))
+}
+
 fn describe(err: &serde_path_to_error::Error<serde_json::Error>, section: &str) -> String {
     let path = err.path().to_string();
     let inner = err.inner().to_string();
@@ -248,7 +260,15 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
             match crate::services::ServiceConfig::from_json(&service_name, &config, &base_dir) {
                 Ok(parsed) => parsed,
                 Err(err) => {
-                    errors.push(WorkflowError::new(err.to_string(), origin));
+                    let text = err.to_string();
+                    let detail = text
+                        .strip_prefix(&format!("service `{service_name}`"))
+                        .unwrap_or(&text);
+                    let origin = node
+                        .and_then(|n| named_field(n, detail))
+                        .map(|n| n.origin.clone())
+                        .or(origin);
+                    errors.push(WorkflowError::new(text, origin));
                     continue;
                 }
             };
@@ -548,7 +568,11 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
                 errors.push(
                     WorkflowError::new(
                         format!("kind `{}` calls a `{role}` service; name one with `service = \"NAME\"`", kind.kind()),
-                        Some(stage.node.origin.clone()),
+                        stage
+                            .node
+                            .get("kind")
+                            .map(|n| n.origin.clone())
+                            .or_else(|| Some(stage.node.origin.clone())),
                     )
                     .in_stage(&stage.name),
                 );
@@ -575,17 +599,14 @@ pub(super) fn validate(path: &Path, tree: Node) -> Result<Workflow, WorkflowErro
             has_service: stage.raw.service.is_some(),
         };
         if let Err(message) = kind.validate(&*params, &wiring) {
-            errors.push(
-                WorkflowError::new(
-                    message,
-                    stage
-                        .node
-                        .get("params")
-                        .map(|n| n.origin.clone())
-                        .or_else(|| Some(stage.node.origin.clone())),
-                )
-                .in_stage(&stage.name),
-            );
+            let params_node = stage.node.get("params");
+            let origin = params_node
+                .and_then(|n| named_field(n, &message))
+                .or(params_node)
+                .unwrap_or(&stage.node)
+                .origin
+                .clone();
+            errors.push(WorkflowError::new(message, Some(origin)).in_stage(&stage.name));
             ok = false;
         }
         if !ok {

@@ -16,6 +16,7 @@ mod harness;
 mod kill;
 mod matching;
 mod optimize;
+mod real_protocols;
 mod report;
 mod runner;
 mod security;
