@@ -436,8 +436,9 @@ fn objaverse_fixture(root: &Path) -> PathBuf {
 
 // ---------------------------------------------------------------- Sweet Home 3D
 
-/// A `BlendSwap-CC-0.sh3f` with the table and the lamp.
-fn sweethome3d_fixture(dir: &Path) -> PathBuf {
+/// A `BlendSwap-CC-0.sh3f` with the table and the lamp (also the library of
+/// `real_protocols`).
+pub fn sweethome3d_fixture(dir: &Path) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     let path = dir.join("BlendSwap-CC-0.sh3f");
     let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());

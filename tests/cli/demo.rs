@@ -32,14 +32,10 @@ fn the_demo_exports_valid_gltf_for_every_item_and_reruns_cached() {
     let mut gltf: Vec<PathBuf> = Vec::new();
     for item in ITEMS {
         let dir = project.path(&format!("out/{item}"));
-        for file in [
-            "model.gltf",
-            "model.bin",
-            "model.obj",
-            "model.mtl",
-            "provenance.json",
-            "relight/contact_sheet.png",
-        ] {
+        for file in crate::support::EXPORT_FILES
+            .iter()
+            .chain(&["relight/contact_sheet.png"])
+        {
             assert!(dir.join(file).is_file(), "{item}: no {file}");
         }
         let provenance: Value =

@@ -151,13 +151,7 @@ fn the_pipeline_fits_exports_and_relights_the_chair_and_reruns_cached() {
 
     // Export and relight publish under out/<item>/.
     let out = project.path("out").join(item);
-    for file in [
-        "model.gltf",
-        "model.bin",
-        "model.obj",
-        "model.mtl",
-        "provenance.json",
-    ] {
+    for file in crate::support::EXPORT_FILES {
         assert!(out.join(file).is_file(), "out/{item}/{file}");
     }
     let gltf = read_json(&out.join("model.gltf"));

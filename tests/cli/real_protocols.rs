@@ -1,7 +1,8 @@
 //! The shipped Sweet Home 3D workflow from `load` to `relight` with every
 //! service on its real protocol (`a1111`, the `http` matcher, `openai-chat`)
 //! against stand-in servers on loopback, on a real model of the Blend Swap
-//! library packed as Debian ships it (a `.sh3f` zip).
+//! library packed as Debian ships it (a `.sh3f` zip; the run takes its first
+//! item).
 //!
 //! The stand-ins are labelled as such: no diffusion model, no Matcher, no LLM
 //! runs. Each answers in its protocol's real shapes with bodies a real server
@@ -12,7 +13,6 @@
 //! categories from the request's own schema. Costs are cut with `--set` as in
 //! the demo tests, so the run takes seconds.
 
-use std::io::Write as _;
 use std::path::{Path, PathBuf};
 
 use base64::Engine as _;
@@ -20,10 +20,7 @@ use base64::engine::general_purpose::STANDARD;
 use serde_json::{Value, json};
 
 use crate::fake_a1111::{Answer, FakeA1111, Seen};
-use crate::support::{Project, sweethome3d};
-
-/// The model run: Blend Swap's table (two materials, wood and metal).
-const MODEL: &str = "table";
+use crate::support::Project;
 
 /// A running stand-in: its base URL and the server kept alive with it.
 pub struct StandIn {
@@ -65,11 +62,7 @@ pub fn diffusion_stand_in() -> StandIn {
         "/controlnet/model_list" => json_answer(&json!({ "model_list": CONTROLNET_MODELS })),
         "/controlnet/module_list" => json_answer(&json!({ "module_list": CONTROLNET_MODULES })),
         "/sdapi/v1/txt2img" => txt2img(seen),
-        _ => (
-            404,
-            "application/json",
-            br#"{"detail":"Not Found"}"#.to_vec(),
-        ),
+        _ => error_answer(404, r#"{"detail":"Not Found"}"#),
     });
     StandIn {
         url: server.url.clone(),
@@ -79,6 +72,11 @@ pub fn diffusion_stand_in() -> StandIn {
 
 fn json_answer(value: &Value) -> Answer {
     (200, "application/json", value.to_string().into_bytes())
+}
+
+/// An error status with its JSON body, as the server words it.
+fn error_answer(status: u16, body: &str) -> Answer {
+    (status, "application/json", body.as_bytes().to_vec())
 }
 
 fn decode_png(text: &str) -> Option<image::DynamicImage> {
@@ -97,11 +95,9 @@ fn encode_png(image: &image::DynamicImage) -> String {
 fn txt2img(seen: &Seen) -> Answer {
     let body = &seen.body;
     let (Some(width), Some(height)) = (body["width"].as_u64(), body["height"].as_u64()) else {
-        return (
+        return error_answer(
             422,
-            "application/json",
-            br#"{"detail":[{"loc":["body","width"],"msg":"field required","type":"value_error.missing"}]}"#
-                .to_vec(),
+            r#"{"detail":[{"loc":["body","width"],"msg":"field required","type":"value_error.missing"}]}"#,
         );
     };
     let (width, height) = (width as u32, height as u32);
@@ -114,11 +110,9 @@ fn txt2img(seen: &Seen) -> Answer {
         .and_then(|u| u["image"].as_str())
         .and_then(decode_png)
     else {
-        return (
+        return error_answer(
             500,
-            "application/json",
-            br#"{"error":"RuntimeError","detail":"","body":"","errors":"ControlNet unit 0 has no image"}"#
-                .to_vec(),
+            r#"{"error":"RuntimeError","detail":"","body":"","errors":"ControlNet unit 0 has no image"}"#,
         );
     };
     let normal = image::imageops::resize(
@@ -202,11 +196,7 @@ pub fn matcher_stand_in() -> StandIn {
     let server = FakeA1111::start(|seen| match seen.path.as_str() {
         "/health" => json_answer(&json!({"status": "ok", "model": "stand-in"})),
         "/match" => segment(&seen.body),
-        _ => (
-            404,
-            "application/json",
-            br#"{"error":"not found"}"#.to_vec(),
-        ),
+        _ => error_answer(404, r#"{"error":"not found"}"#),
     });
     StandIn {
         url: server.url.clone(),
@@ -222,11 +212,9 @@ fn segment(body: &Value) -> Answer {
         field("reference_mask"),
         field("target_image"),
     ) else {
-        return (
+        return error_answer(
             400,
-            "application/json",
-            br#"{"error":"expected base64 PNGs `reference_image`, `reference_mask`, `target_image`"}"#
-                .to_vec(),
+            r#"{"error":"expected base64 PNGs `reference_image`, `reference_mask`, `target_image`"}"#,
         );
     };
     let mask = image::imageops::resize(
@@ -264,11 +252,9 @@ fn segment(body: &Value) -> Answer {
 pub fn chat_stand_in() -> StandIn {
     let server = FakeA1111::start(|seen| {
         if seen.path != "/v1/chat/completions" {
-            return (
+            return error_answer(
                 404,
-                "application/json",
-                br#"{"error":{"message":"Invalid URL","type":"invalid_request_error","param":null,"code":null}}"#
-                    .to_vec(),
+                r#"{"error":{"message":"Invalid URL","type":"invalid_request_error","param":null,"code":null}}"#,
             );
         }
         let body = &seen.body;
@@ -313,37 +299,7 @@ pub fn chat_stand_in() -> StandIn {
     }
 }
 
-/// `BlendSwap-CC-0.sh3f` under `dir` holding the shared `MODEL` with a
-/// catalogue entry, as Debian's `sweethome3d-furniture` ships the library.
-fn furniture_library(dir: &Path) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let path = dir.join("BlendSwap-CC-0.sh3f");
-    let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
-    let options = zip::write::SimpleFileOptions::default()
-        .compression_method(zip::CompressionMethod::Deflated);
-    zip.start_file("PluginFurnitureCatalog.properties", options)
-        .unwrap();
-    let catalogue = format!(
-        "id=BlendSwap-CC-0\nname=Blend Swap CC-0\nid#1=Blend Swap CC-0#{MODEL}\nname#1=Table\ncategory#1=Living room\nmodel#1=/{MODEL}/{MODEL}.obj\nwidth#1=120\ndepth#1=80\nheight#1=74\n"
-    );
-    zip.write_all(catalogue.as_bytes()).unwrap();
-    for entry in std::fs::read_dir(sweethome3d().join(MODEL))
-        .unwrap()
-        .flatten()
-    {
-        zip.start_file(
-            format!("{MODEL}/{}", entry.file_name().to_string_lossy()),
-            options,
-        )
-        .unwrap();
-        zip.write_all(&std::fs::read(entry.path()).unwrap())
-            .unwrap();
-    }
-    zip.finish().unwrap();
-    path
-}
-
-/// The stages of the shipped graph, per item, then per run.
+/// The per-item stages of the shipped graph (besides the per-run `exemplars`).
 const ITEM_STAGES: &[&str] = &[
     "load",
     "views",
@@ -360,7 +316,7 @@ const ITEM_STAGES: &[&str] = &[
 #[test]
 fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol() {
     let project = Project::new();
-    let library = furniture_library(&project.path("furniture"));
+    let library = crate::datasets::sweethome3d_fixture(&project.path("furniture"));
     let (diffusion, matcher, chat) = (diffusion_stand_in(), matcher_stand_in(), chat_stand_in());
     let workflow = Path::new(env!("CARGO_MANIFEST_DIR")).join("workflows/sweethome3d.toml");
     let mut args = crate::kill::demo_args(&workflow, &project);
@@ -411,7 +367,11 @@ fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol(
     assert_eq!(items.len(), 1, "{ledger}");
     let item = items[0].clone();
     for stage in ITEM_STAGES {
-        assert_eq!(ran(stage), [item.clone()], "stage `{stage}`:\n{ledger}");
+        assert_eq!(
+            ran(stage),
+            std::slice::from_ref(&item),
+            "stage `{stage}`:\n{ledger}"
+        );
     }
 
     // What the stages made of the real protocols' answers, through `show`.
@@ -501,22 +461,12 @@ fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol(
         Some("Bearer sk-stand-in-not-a-key")
     );
 
-    // The export is published.
-    let out = project.path("out");
-    let published: Vec<String> = crate::support::tree(&out)
-        .into_iter()
-        .map(|(path, _)| path)
-        .collect();
-    for file in [
-        "model.gltf",
-        "model.bin",
-        "model.obj",
-        "model.mtl",
-        "provenance.json",
-    ] {
-        assert!(
-            published.iter().any(|p| p.ends_with(&format!("/{file}"))),
-            "`{file}` not published; out/ holds {published:?}"
-        );
+    // The export and the relit previews are published.
+    let out = project.path("out").join(&item);
+    for file in crate::support::EXPORT_FILES
+        .iter()
+        .chain(&["relight/contact_sheet.png"])
+    {
+        assert!(out.join(file).is_file(), "out/{item}/{file} is missing");
     }
 }

@@ -100,6 +100,15 @@ impl Project {
     }
 }
 
+/// What `materials.export` publishes in `out/<item>/`.
+pub const EXPORT_FILES: [&str; 5] = [
+    "model.gltf",
+    "model.bin",
+    "model.obj",
+    "model.mtl",
+    "provenance.json",
+];
+
 /// The shared Sweet Home 3D furniture, `shared/data/sweethome3d/blendswap-cc-0`
 /// beside the checkout (or under `TEXPRO_TEST_DATA`).
 pub fn sweethome3d() -> PathBuf {
