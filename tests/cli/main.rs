@@ -17,6 +17,7 @@ mod kill;
 mod matcher_server;
 mod matching;
 mod optimize;
+mod real_protocols;
 mod report;
 mod runner;
 mod security;
