@@ -51,6 +51,19 @@ impl Adam {
 
     /// One step of size `lr` along `-grad`, then clamps into `bounds`.
     pub fn step(&mut self, x: &mut [f32], grad: &[f32], lr: f32, bounds: Option<(f32, f32)>) {
+        self.step_scaled(x, grad, lr, None, bounds);
+    }
+
+    /// [`Adam::step`] with element `k`'s step size `lr * scales[k]` (the
+    /// moments are kept alike, so a scale only slows an element down).
+    pub fn step_scaled(
+        &mut self,
+        x: &mut [f32],
+        grad: &[f32],
+        lr: f32,
+        scales: Option<&[f32]>,
+        bounds: Option<(f32, f32)>,
+    ) {
         debug_assert_eq!(x.len(), self.m.len());
         self.steps += 1;
         let AdamConfig {
@@ -64,6 +77,7 @@ impl Adam {
             let g = if grad[k].is_finite() { grad[k] } else { 0.0 };
             self.m[k] = beta1 * self.m[k] + (1.0 - beta1) * g;
             self.v[k] = beta2 * self.v[k] + (1.0 - beta2) * g * g;
+            let lr = scales.map_or(lr, |s| lr * s[k]);
             let step = lr * (self.m[k] / c1) / ((self.v[k] / c2).sqrt() + epsilon);
             x[k] -= step;
             if let Some((lo, hi)) = bounds {

@@ -90,6 +90,15 @@ pub struct FitOptions {
     pub placement_steps: usize,
     /// Their size, in normalised units.
     pub placement_step: f32,
+    /// Step size, as a fraction of `material_lr`, of a parameter whose
+    /// effect one view cannot show (gloss, metalness, relief, a metal's
+    /// colour; see [`super::visibility`]): a parameter moves at
+    /// `held_step + (1 - held_step) * share` of the step, `share` being how
+    /// much of its effect is diffuse colour. 1 moves every parameter alike.
+    pub held_step: f32,
+    /// Whether the references' white balance and exposure are taken into
+    /// the lights before the fit (see [`super::balance`]).
+    pub white_balance: bool,
 }
 
 /// 60 + 60 iterations on 128^2 maps: a three-part chair at the default
@@ -136,6 +145,8 @@ impl Default for FitOptions {
             stage1_lights: true,
             placement_steps: 12,
             placement_step: 0.01,
+            held_step: 0.0,
+            white_balance: true,
         }
     }
 }
@@ -381,6 +392,7 @@ pub fn search_uv_scales(
         light_warmup_iters: 0,
         // Trial fits are scored under `radiance`, so they hold it.
         stage1_lights: false,
+        white_balance: false,
         ..options.clone()
     };
     let trials_on = options.uv_scale_trials > 0 && options.uv_scale_trial_iters > 0;
@@ -560,7 +572,46 @@ fn fit_dyn(
             expected: v.view.lights,
         });
     }
-    // The lights' prior is centred on the room's, before any stage 0.
+    // With the visibility rule on, metal parts are left as matched (see
+    // [`super::visibility::is_metal`]).
+    let lights_blind: Vec<bool> = if options.held_step < 1.0 {
+        parts
+            .iter()
+            .map(|p| super::visibility::is_metal(&p.graph))
+            .collect()
+    } else {
+        vec![false; parts.len()]
+    };
+    let balanced;
+    let initial_radiance = match options
+        .white_balance
+        .then(|| {
+            let textures: Vec<Texture> = parts
+                .iter()
+                .map(|p| Texture::from_maps(&p.graph.evaluate(options.map_size)))
+                .collect();
+            let scales: Vec<f32> = parts.iter().map(|p| p.uv_scale).collect();
+            super::balance::white_balance(
+                views,
+                parts,
+                &textures,
+                &scales,
+                initial_radiance,
+                &lights_blind,
+            )
+        })
+        .flatten()
+    {
+        Some(gain) => {
+            balanced = initial_radiance
+                .iter()
+                .map(|r| [r[0] * gain[0], r[1] * gain[1], r[2] * gain[2]])
+                .collect::<Vec<_>>();
+            &balanced[..]
+        }
+        None => initial_radiance,
+    };
+    // The lights' prior is centred on the balanced room's, before any stage 0.
     let room_log = log_from_lights(initial_radiance);
     let warmed;
     let initial_radiance =
@@ -573,6 +624,7 @@ fn fit_dyn(
                 light_warmup_iters: 0,
                 coarse_sigma: 0.0,
                 placement_steps: 0,
+                white_balance: false,
                 ..options.clone()
             };
             warmed = fit_dyn(
@@ -588,6 +640,23 @@ fn fit_dyn(
         } else {
             initial_radiance
         };
+    // A metal part is not fitted at all, so that neither its parameters,
+    // its scale and placement nor the lights chase its reflections; it
+    // keeps its matched material.
+    let unblind: Vec<FitPart>;
+    let parts = if lights_blind.iter().any(|b| *b) {
+        unblind = parts
+            .iter()
+            .zip(&lights_blind)
+            .map(|(p, &blind)| FitPart {
+                view: if blind { None } else { p.view },
+                ..p.clone()
+            })
+            .collect();
+        &unblind[..]
+    } else {
+        parts
+    };
     let uv_scales = search_uv_scales(views, parts, initial_radiance, extractor, options)?;
     let fitted: Vec<usize> = (0..parts.len())
         .filter(|&p| parts[p].view.is_some())
@@ -606,6 +675,14 @@ fn fit_dyn(
         .collect();
     let total_params = flat.len();
     let mut start_params = flat.clone();
+    let held = options.held_step.clamp(0.0, 1.0);
+    let step_scales: Option<Vec<f32>> = (held < 1.0).then(|| {
+        fitted
+            .iter()
+            .flat_map(|&p| super::visibility::diffuse_shares(&parts[p].graph))
+            .map(|share| held + (1.0 - held) * share)
+            .collect()
+    });
     let mut log_light = log_from_lights(initial_radiance);
     let mut adam_m = Adam::new(total_params, options.adam);
     let mut adam_l = Adam::new(log_light.len(), options.adam);
@@ -761,7 +838,13 @@ fn fit_dyn(
         }
         timings.backward += t3.elapsed();
         let lr = options.material_lr * options.schedule.factor(it, iters);
-        adam_m.step(&mut flat, &g_flat, lr, Some((0.0, 1.0)));
+        adam_m.step_scaled(
+            &mut flat,
+            &g_flat,
+            lr,
+            step_scales.as_deref(),
+            Some((0.0, 1.0)),
+        );
         if it >= options.material_iters || options.stage1_lights {
             // d/d log I = I d/dI.
             let g_log: Vec<f32> = grads

@@ -119,6 +119,10 @@ crate::stage_params! {
         pub placement_steps: usize = FitOptions::default().placement_steps,
         /// Their size, in normalised units.
         pub placement_step: f32 = FitOptions::default().placement_step,
+        /// Step of a parameter one view cannot show (gloss, metalness, relief, a metal's colour), as a fraction of the step; 1: every parameter alike.
+        pub held_step: f32 = FitOptions::default().held_step,
+        /// Whether the references' white balance and exposure (one RGB gain, a median over parts) are taken into the lights before the fit.
+        pub white_balance: bool = FitOptions::default().white_balance,
         /// Longer side of the masked crops whose CNN features L_gram compares.
         pub gram_size: usize = DEFAULT_GRAM_SIZE,
         /// Feature extractor of L_gram: `{kind = "builtin"}` or `{kind = "vgg16", weights = "PATH"}`.
@@ -167,6 +171,8 @@ impl MaterialsOptimizeParams {
             stage1_lights: self.stage1_lights,
             placement_steps: self.placement_steps,
             placement_step: self.placement_step,
+            held_step: self.held_step,
+            white_balance: self.white_balance,
         }
     }
 }
@@ -283,8 +289,10 @@ impl StageKind for MaterialsOptimize {
     // 3: weak priors, lights in stage 1, the placement search; 4: UV-scale
     // trials longer, at larger steps, scored on the pattern alone; 5:
     // specular lobes aimed at and widened to their light cells, placements
-    // searched in the UV-scale trials; 6: `start_uv_scale` recorded.
-    const VERSION: u32 = 6;
+    // searched in the UV-scale trials; 6: `start_uv_scale` recorded; 7:
+    // white balance into the lights, parameters a view cannot show held,
+    // metal parts left as matched.
+    const VERSION: u32 = 7;
     const DOC: &'static str = "Fits each part's procedural material, and then jointly the RGB intensities of the adaptive room's five area lights, to the references by differentiable rendering (section 3.5): floor and four grey walls around the object, a light on each wall and one above, two bounces; GGX shading of the graphs' maps; loss l1 L_resized + l2 L_pixel + l3 L_stat + l4 L_gram (eq. 2-6); weak Gaussian priors toward the matched materials and the room's lights (a MAP fit, so that a colour cast the images cannot place is split by what is expected); Adam, stage 1 materials and (at small steps) lights, stage 2 both, the patterns' offsets and phases chosen by trial at the start of stage 2; each part only in its own view. Output `fitted`: `fitted.json`, `graphs/<part>.toml`, `renders/`.";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
