@@ -1,24 +1,25 @@
-//! GLB-folder datasets: `3dcompat` (3DCoMPaT's GLB shapes) and `objaverse`
-//! (the GLB files the `objaverse` downloader writes, plus an annotations JSON).
-//! Part names come from the glTF node/mesh names when `mesh.load` reads them
-//! with `parts = "group"` (what `workflows/3dcompat.toml` sets).
+//! Folders (or zips) of glTF shapes: `3dcompat` (3DCoMPaT's shapes) and
+//! `objaverse` (the GLB files the `objaverse` downloader writes, plus an
+//! annotations JSON). Part names come from the glTF node/mesh names when
+//! `mesh.load` reads them with `parts = "group"` (what `workflows/3dcompat.toml` sets).
 //!
 //! The layouts, as checked against the datasets' own loaders:
-//! - 3DCoMPaT++ (`Vision-CAIR/3DCoMPaT-v2`, `loaders/3D/compat3D.py`): the
-//!   shapes are `models/<shape_id>.glb`, a shape id is 6 characters
-//!   `XX_YYY` whose first two hex digits index `metadata/classes.json` (an
-//!   array of class names such as `chair`). The original 3DCoMPaT
-//!   (`Vision-CAIR/3DCoMPaT`, `metadata/README.md`) names GLBs by a 36-character
-//!   model id and maps it to a class index in `labels.json`, and to its parts'
-//!   material categories in `part_material_map.json`
-//!   (`{"<id>": {"<part>": "<material category>"}}`). In both, each part is a
-//!   glTF node whose name is the part name (`seat`, `leg`, ...).
-//!   `metadata` names the folder with `classes.json` (and, for the original
-//!   release, `labels.json` and `part_material_map.json`); without it, the
-//!   category is the GLB's parent folder name (for folders sorted by class).
+//! - 3DCoMPaT++ (`Vision-CAIR/3DCoMPaT-v2`, `loaders/3D/compat3D.py` and
+//!   `utils3D/gltf.py`): the shapes are `models/<XX_YYY>.gltf` inside
+//!   `3DCoMPaT_ZIP.zip` (with `textures_map.json` and `styles/`); each part is
+//!   a glTF node named by its fine part name (`seat`, `leg`, ...), and the
+//!   images are placeholders the loader rewrites per style. The original
+//!   3DCoMPaT (`Vision-CAIR/3DCoMPaT`, `compat_api/3D/compat3D.py`) has
+//!   `raw_models.zip` with `<36-character model id>.glb` at its root. `root`
+//!   is such a zip, or a folder of the unzipped `.gltf`/`.glb` files; from a zip,
+//!   the shapes selected after the filters (and the buffers they name) are
+//!   extracted into the cache, so nothing else is unpacked. `metadata` names the
+//!   release's `metadata/` folder (see [`super::compat`]): classes and the
+//!   parts' material truth; without it, the category is the shape's parent
+//!   folder name (for folders sorted by class).
 //! - Objaverse 1.0 (objaverse.allenai.org, "Objaverse 1.0 API"): the
 //!   downloader writes `glbs/<000-NNN>/<uid>.glb` (32 hex digits) and
-//!   `objaverse.load_annotations()` returns `uid -> {name, tags: [{name,
+//!   `objaverse.load_annotations()` returns `uid -> {uid, name, tags: [{name,
 //!   slug}], categories: [{name, slug}], ...}`; `annotations` is that mapping
 //!   saved as JSON (`json.dump`). Tags given as plain strings are accepted too.
 
@@ -27,8 +28,9 @@ use std::path::{Path, PathBuf};
 use serde::Deserialize;
 use serde_json::Value;
 
+use super::compat::{CompatMetadata, read_json};
 use super::threedfuture::missing_root;
-use super::{Dataset, DatasetError, Item, Items, Problem, check_id, render_template};
+use super::{Dataset, DatasetError, Item, Items, Problem, check_id, render_template, slug};
 
 /// Which layout a GLB folder follows.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -49,13 +51,13 @@ impl Flavour {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct Config {
-    /// The folder of GLB files (searched recursively).
+    /// The folder of `.glb`/`.gltf` files (searched recursively), or (3dcompat)
+    /// the release's zip (`3DCoMPaT_ZIP.zip`, `raw_models.zip`).
     root: PathBuf,
     /// Objaverse: the annotations JSON (uid -> {name, tags, categories}).
     #[serde(default)]
     annotations: Option<PathBuf>,
-    /// 3DCoMPaT: the metadata folder (`classes.json`, optionally `labels.json`
-    /// and `part_material_map.json`).
+    /// 3DCoMPaT: the release's `metadata/` folder (see [`super::compat`]).
     #[serde(default)]
     metadata: Option<PathBuf>,
     /// A prompt template over item fields.
@@ -66,6 +68,8 @@ struct Config {
 pub struct GlbFolder {
     flavour: Flavour,
     config: Config,
+    /// Where shapes read from a zip are extracted.
+    cache: PathBuf,
     allow_outside_root: bool,
 }
 
@@ -73,6 +77,7 @@ impl GlbFolder {
     pub fn from_config(
         flavour: Flavour,
         config: Value,
+        cache: &Path,
         allow_outside_root: bool,
     ) -> Result<Self, DatasetError> {
         let name = flavour.name();
@@ -102,26 +107,119 @@ impl GlbFolder {
         Ok(Self {
             flavour,
             config,
+            cache: cache.join("datasets").join(name),
             allow_outside_root,
         })
     }
 }
 
-fn glb_files(dir: &Path, out: &mut Vec<PathBuf>) {
+/// Whether a file name is a glTF shape (`.glb`, or `.gltf` as 3DCoMPaT++ ships them).
+fn is_gltf(name: &Path) -> bool {
+    name.extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("glb") || e.eq_ignore_ascii_case("gltf"))
+}
+
+fn gltf_files(dir: &Path, out: &mut Vec<PathBuf>) {
     let Ok(entries) = std::fs::read_dir(dir) else {
         return;
     };
     for entry in entries.flatten() {
         let path = entry.path();
         if path.is_dir() {
-            glb_files(&path, out);
-        } else if path
-            .extension()
-            .is_some_and(|e| e.eq_ignore_ascii_case("glb"))
-        {
+            gltf_files(&path, out);
+        } else if is_gltf(&path) {
             out.push(path);
         }
     }
+}
+
+/// Whether `root` names a zip archive rather than a folder.
+fn is_zip(root: &Path) -> bool {
+    root.is_file()
+        && root
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("zip"))
+}
+
+fn open_zip(path: &Path) -> Result<zip::ZipArchive<std::fs::File>, DatasetError> {
+    let read = |message: String| DatasetError::Read {
+        path: path.to_path_buf(),
+        message,
+    };
+    let file = std::fs::File::open(path).map_err(|e| read(e.to_string()))?;
+    zip::ZipArchive::new(file).map_err(|e| read(format!("not a zip archive: {e}")))
+}
+
+/// The folder a zip's shapes are extracted to: named by the zip's name, size
+/// and modification time (hashing a many-gigabyte archive on every plan would
+/// cost more than the extraction saves).
+fn extraction_dir(cache: &Path, zip: &Path) -> Result<PathBuf, DatasetError> {
+    let meta = std::fs::metadata(zip).map_err(|e| DatasetError::Read {
+        path: zip.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    let modified = meta
+        .modified()
+        .ok()
+        .and_then(|t| t.duration_since(std::time::UNIX_EPOCH).ok())
+        .map_or(0, |d| d.as_secs());
+    let stem = zip
+        .file_stem()
+        .map(|s| slug(&s.to_string_lossy()))
+        .unwrap_or_default();
+    Ok(cache.join(format!("{stem}-{}-{modified}", meta.len())))
+}
+
+/// The zip member `member` written to `dest` (atomically: a staging file renamed).
+fn extract_member(
+    archive: &mut zip::ZipArchive<std::fs::File>,
+    member: &str,
+    dest: &Path,
+) -> Result<(), String> {
+    if dest.is_file() {
+        return Ok(());
+    }
+    let mut entry = archive
+        .by_name(member)
+        .map_err(|e| format!("`{member}`: {e}"))?;
+    let dir = dest.parent().ok_or("no parent folder")?;
+    std::fs::create_dir_all(dir).map_err(|e| format!("cannot create `{}`: {e}", dir.display()))?;
+    let mut staging = tempfile::NamedTempFile::new_in(dir)
+        .map_err(|e| format!("cannot write in `{}`: {e}", dir.display()))?;
+    std::io::copy(&mut entry, &mut staging)
+        .map_err(|e| format!("cannot extract `{member}`: {e}"))?;
+    staging
+        .persist(dest)
+        .map_err(|e| format!("cannot write `{}`: {e}", dest.display()))?;
+    Ok(())
+}
+
+/// The external buffers a `.gltf` names (not `data:` URIs), as relative paths.
+fn external_buffers(gltf: &Path) -> Result<Vec<String>, String> {
+    let text = std::fs::read(gltf).map_err(|e| e.to_string())?;
+    let json: Value = serde_json::from_slice(&text).map_err(|e| format!("not glTF JSON: {e}"))?;
+    let mut out = Vec::new();
+    for uri in json["buffers"]
+        .as_array()
+        .into_iter()
+        .flatten()
+        .filter_map(|b| b["uri"].as_str())
+        .filter(|uri| !uri.starts_with("data:"))
+    {
+        let path = Path::new(uri);
+        if path.is_absolute()
+            || uri.contains("://")
+            || path
+                .components()
+                .any(|c| !matches!(c, std::path::Component::Normal(_)))
+        {
+            return Err(format!(
+                "buffer `{uri}` is not a relative path inside the archive"
+            ));
+        }
+        out.push(uri.to_string());
+    }
+    Ok(out)
 }
 
 /// Tags and categories in Objaverse annotations are `{name, slug}` objects
@@ -141,92 +239,14 @@ fn names_of(value: Option<&Value>) -> Vec<String> {
         .unwrap_or_default()
 }
 
-fn read_json(path: &Path, expected: &str) -> Result<Value, DatasetError> {
-    let bytes = std::fs::read(path).map_err(|err| DatasetError::Read {
-        path: path.to_path_buf(),
-        message: err.to_string(),
-    })?;
-    serde_json::from_slice(&bytes).map_err(|err| DatasetError::Read {
-        path: path.to_path_buf(),
-        message: format!("expected {expected}: {err}"),
-    })
-}
-
-/// 3DCoMPaT's metadata, as far as the adapter uses it.
-#[derive(Debug, Default)]
-struct CompatMetadata {
-    classes: Vec<String>,
-    /// Original release: model id -> class index.
-    labels: serde_json::Map<String, Value>,
-    /// Original release: model id -> {part -> material category}.
-    part_materials: serde_json::Map<String, Value>,
-}
-
-impl CompatMetadata {
-    fn read(dir: &Path) -> Result<Self, DatasetError> {
-        let classes_file = dir.join("classes.json");
-        let classes = match read_json(&classes_file, "a JSON array of class names")? {
-            Value::Array(names) => names
-                .into_iter()
-                .map(|n| match n {
-                    Value::String(s) => Ok(s),
-                    other => Err(DatasetError::Read {
-                        path: classes_file.clone(),
-                        message: format!("expected class names as strings, found {other}"),
-                    }),
-                })
-                .collect::<Result<_, _>>()?,
-            _ => {
-                return Err(DatasetError::Read {
-                    path: classes_file,
-                    message: "expected a JSON array of class names".into(),
-                });
-            }
-        };
-        let object = |file: &str, expected: &str| -> Result<serde_json::Map<String, Value>, _> {
-            let path = dir.join(file);
-            if !path.is_file() {
-                return Ok(serde_json::Map::new());
-            }
-            match read_json(&path, expected)? {
-                Value::Object(map) => Ok(map),
-                _ => Err(DatasetError::Read {
-                    path,
-                    message: format!("expected {expected}"),
-                }),
-            }
-        };
-        Ok(Self {
-            classes,
-            labels: object("labels.json", "a JSON object of model id -> class index")?,
-            part_materials: object(
-                "part_material_map.json",
-                "a JSON object of model id -> {part: material category}",
-            )?,
-        })
-    }
-
-    /// The class of a shape: `labels.json` when it names the id, else the
-    /// 3DCoMPaT++ id prefix (two hex digits before `_`).
-    fn class_of(&self, id: &str) -> Option<&str> {
-        let index = match self.labels.get(id) {
-            Some(v) => v.as_u64().map(|i| i as usize),
-            None => id
-                .split_once('_')
-                .filter(|(prefix, _)| prefix.len() == 2)
-                .and_then(|(prefix, _)| usize::from_str_radix(prefix, 16).ok()),
-        }?;
-        self.classes.get(index).map(String::as_str)
-    }
-}
-
 impl Dataset for GlbFolder {
     fn items(&self) -> Result<Items, DatasetError> {
         let root = &self.config.root;
-        if !root.is_dir() {
+        let zipped = self.flavour == Flavour::ThreeDCompat && is_zip(root);
+        if !zipped && !root.is_dir() {
             let how = match self.flavour {
                 Flavour::ThreeDCompat => {
-                    "download 3DCoMPaT++'s 3D shapes (`python download/download.py --outdir DIR --modality 3D_ZIP` from github.com/Vision-CAIR/3DCoMPaT-v2), unzip `3DCoMPaT_ZIP.zip`, and set THREEDCOMPAT_ROOT (or `root`) to its `models/` folder of `.glb` shapes and THREEDCOMPAT_METADATA (`metadata`) to the repository's `metadata/` folder"
+                    "download 3DCoMPaT++'s 3D shapes (`python download/download.py --outdir DIR --modality 3D_ZIP` from github.com/Vision-CAIR/3DCoMPaT-v2), and set THREEDCOMPAT_ROOT (or `root`) to `3DCoMPaT_ZIP.zip` (or the folder it unzips to) and THREEDCOMPAT_METADATA (`metadata`) to the repository's `metadata/` folder"
                 }
                 Flavour::Objaverse => {
                     "download objects with the `objaverse` Python package (`objaverse.load_objects(uids)` writes `~/.objaverse/hf-objaverse-v1/glbs/`), save `objaverse.load_annotations(uids)` with `json.dump`, and set OBJAVERSE_ROOT (or `root`) to the `glbs` folder and OBJAVERSE_ANNOTATIONS (`annotations`) to the JSON file"
@@ -250,23 +270,41 @@ impl Dataset for GlbFolder {
             Some(dir) if !dir.is_dir() => {
                 return Err(missing_root(
                     dir,
-                    "`metadata` is the `metadata/` folder of github.com/Vision-CAIR/3DCoMPaT-v2 (it holds `classes.json`)",
+                    "`metadata` is the `metadata/` folder of github.com/Vision-CAIR/3DCoMPaT-v2 (3DCoMPaT++) or of github.com/Vision-CAIR/3DCoMPaT (the original release)",
                 ));
             }
             Some(dir) => Some(CompatMetadata::read(dir)?),
             None => None,
         };
-        let mut files = Vec::new();
-        glb_files(root, &mut files);
+        // Shape paths relative to the item root: the folder, or the extraction folder.
+        let (item_root, mut files) = if zipped {
+            let archive = open_zip(root)?;
+            let files: Vec<String> = archive
+                .file_names()
+                .filter_map(Result::ok)
+                .map(|n| n.into_owned())
+                .filter(|n| !n.ends_with('/') && !n.starts_with("__MACOSX/"))
+                .filter(|n| is_gltf(Path::new(n)))
+                .collect();
+            (extraction_dir(&self.cache, root)?, files)
+        } else {
+            let mut paths = Vec::new();
+            gltf_files(root, &mut paths);
+            let files = paths
+                .iter()
+                .map(|p| {
+                    p.strip_prefix(root)
+                        .unwrap_or(p)
+                        .to_string_lossy()
+                        .replace('\\', "/")
+                })
+                .collect();
+            (root.clone(), files)
+        };
         files.sort();
         let mut items = Items::default();
-        for path in files {
-            let relative = path
-                .strip_prefix(root)
-                .unwrap_or(&path)
-                .to_string_lossy()
-                .replace('\\', "/");
-            let id = path
+        for relative in files {
+            let id = Path::new(&relative)
                 .file_stem()
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_default();
@@ -282,37 +320,11 @@ impl Dataset for GlbFolder {
             fields.insert("mesh".into(), relative.clone().into());
             let default_prompt = match self.flavour {
                 Flavour::ThreeDCompat => {
-                    let from_metadata = metadata
-                        .as_ref()
-                        .and_then(|m| m.class_of(&id))
-                        .map(str::to_string);
-                    if metadata.is_some() && from_metadata.is_none() {
-                        items.problems.push(Problem {
-                            item: id.clone(),
-                            message: format!(
-                                "no class for shape `{id}` in `labels.json` or its id prefix (expected `XX_YYY`, XX a hex index into `classes.json`)"
-                            ),
-                        });
-                        continue;
-                    }
-                    let folder = || {
-                        Path::new(&relative)
-                            .parent()
-                            .and_then(|p| p.file_name())
-                            .map(|s| s.to_string_lossy().into_owned())
-                    };
-                    let category = from_metadata
-                        .or_else(folder)
-                        .unwrap_or_else(|| "object".into())
-                        .replace('_', " ");
-                    fields.insert("category".into(), category.clone().into());
-                    fields.insert("object".into(), category.to_lowercase().into());
-                    if let Some(parts) = metadata
-                        .as_ref()
-                        .and_then(|m| m.part_materials.get(&id))
-                        .filter(|p| p.is_object())
+                    if let Err(message) =
+                        compat_fields(metadata.as_ref(), &id, &relative, &mut fields)
                     {
-                        fields.insert("part_categories".into(), parts.clone());
+                        items.problems.push(Problem { item: id, message });
+                        continue;
                     }
                     "a {category}, photorealistic"
                 }
@@ -340,12 +352,106 @@ impl Dataset for GlbFolder {
             items.items.push(Item {
                 id,
                 fields,
-                root: root.clone(),
+                root: item_root.clone(),
                 allow_outside_root: self.allow_outside_root,
             });
         }
         Ok(items)
     }
+
+    fn prepare(&self, items: Vec<Item>, problems: &mut Vec<Problem>) -> Vec<Item> {
+        let root = &self.config.root;
+        if !(self.flavour == Flavour::ThreeDCompat && is_zip(root)) || items.is_empty() {
+            return items;
+        }
+        let mut archive = match open_zip(root) {
+            Ok(archive) => archive,
+            Err(err) => {
+                problems.extend(items.iter().map(|item| Problem {
+                    item: item.id.clone(),
+                    message: err.to_string(),
+                }));
+                return Vec::new();
+            }
+        };
+        let mut kept = Vec::with_capacity(items.len());
+        for item in items {
+            match extract_shape(&mut archive, &item) {
+                Ok(()) => kept.push(item),
+                Err(message) => problems.push(Problem {
+                    item: item.id.clone(),
+                    message: format!("`{}`: {message}", root.display()),
+                }),
+            }
+        }
+        kept
+    }
+}
+
+/// The 3DCoMPaT fields of shape `id` (at `relative`): its class as `category`
+/// and `object`, the release, and the parts' material truth if the metadata
+/// has it (`part_categories`: part -> category, the first listed;
+/// `part_category_choices`: part -> every listed category).
+fn compat_fields(
+    metadata: Option<&CompatMetadata>,
+    id: &str,
+    relative: &str,
+    fields: &mut serde_json::Map<String, Value>,
+) -> Result<(), String> {
+    let category = match metadata {
+        Some(metadata) => metadata.class_of(id)?.to_string(),
+        None => Path::new(relative)
+            .parent()
+            .and_then(|p| p.file_name())
+            .map_or_else(|| "object".into(), |s| s.to_string_lossy().into_owned()),
+    };
+    let category = category.replace('_', " ");
+    fields.insert("category".into(), category.clone().into());
+    fields.insert("object".into(), category.to_lowercase().into());
+    if let Some(metadata) = metadata {
+        fields.insert("release".into(), metadata.release.name().into());
+        if let Some(choices) = metadata.truth_of(id)? {
+            let first: serde_json::Map<String, Value> = choices
+                .iter()
+                .map(|(part, list)| (part.clone(), list[0].clone()))
+                .collect();
+            fields.insert("part_categories".into(), first.into());
+            fields.insert("part_category_choices".into(), choices.into());
+        }
+    }
+    Ok(())
+}
+
+/// Extracts an item's shape from the zip into its root, with the external
+/// buffers a `.gltf` names: looked up beside it in the archive (the glTF
+/// rule), else at the archive's root (where 3DCoMPaT++'s own loader resolves
+/// the files a shape names).
+fn extract_shape(archive: &mut zip::ZipArchive<std::fs::File>, item: &Item) -> Result<(), String> {
+    let member = item.str_field("mesh").ok_or("no `mesh` field")?.to_string();
+    let dest = item.root.join(&member);
+    extract_member(archive, &member, &dest)?;
+    if !member.to_ascii_lowercase().ends_with(".gltf") {
+        return Ok(());
+    }
+    let folder = Path::new(&member).parent().unwrap_or(Path::new(""));
+    for uri in external_buffers(&dest).map_err(|e| format!("`{member}`: {e}"))? {
+        let beside = folder.join(&uri).to_string_lossy().replace('\\', "/");
+        let source = if archive.index_for_name(&beside).is_some() {
+            beside
+        } else if archive.index_for_name(&uri).is_some() {
+            uri.clone()
+        } else {
+            return Err(format!(
+                "`{member}` names buffer `{uri}`, which is neither `{beside}` nor `{uri}` in the archive"
+            ));
+        };
+        extract_member(
+            archive,
+            &source,
+            &dest.parent().unwrap_or(&item.root).join(&uri),
+        )?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -353,28 +459,25 @@ mod tests {
     use super::*;
 
     #[test]
-    fn compat_classes_come_from_labels_or_the_id_prefix() {
-        let metadata = CompatMetadata {
-            classes: vec!["airplane".into(), "bag".into(), "chair".into()],
-            labels: serde_json::json!({"deadb33f-dead-b33f-b33f-b33ff0000000": 1})
-                .as_object()
-                .cloned()
-                .unwrap(),
-            part_materials: serde_json::Map::new(),
-        };
-        assert_eq!(
-            metadata.class_of("deadb33f-dead-b33f-b33f-b33ff0000000"),
-            Some("bag")
-        );
-        assert_eq!(metadata.class_of("02_01f"), Some("chair"));
-        assert_eq!(metadata.class_of("0f_000"), None, "index past the classes");
-        assert_eq!(metadata.class_of("chair"), None);
-    }
-
-    #[test]
     fn annotation_names_accept_objects_and_strings() {
         let value = serde_json::json!([{"name": "chair", "slug": "chair"}, "wood", 3]);
         assert_eq!(names_of(Some(&value)), ["chair", "wood"]);
         assert!(names_of(None).is_empty());
+    }
+
+    #[test]
+    fn external_buffers_stay_inside_the_archive() {
+        let dir = tempfile::tempdir().unwrap();
+        let file = dir.path().join("a.gltf");
+        std::fs::write(
+            &file,
+            r#"{"buffers": [{"uri": "data:application/octet-stream;base64,AAAA"}, {"uri": "a.bin"}, {"byteLength": 4}]}"#,
+        )
+        .unwrap();
+        assert_eq!(external_buffers(&file).unwrap(), ["a.bin"]);
+        for bad in ["../x.bin", "/etc/passwd", "http://host/x.bin"] {
+            std::fs::write(&file, format!(r#"{{"buffers": [{{"uri": "{bad}"}}]}}"#)).unwrap();
+            assert!(external_buffers(&file).is_err(), "{bad}");
+        }
     }
 }

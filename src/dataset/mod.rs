@@ -7,8 +7,10 @@
 //! cannot be read at all is a [`DatasetError`].
 
 mod builtin;
+mod compat;
 mod glb_folder;
 mod manifest;
+pub mod properties;
 mod sweethome3d;
 mod threedfuture;
 
@@ -18,6 +20,7 @@ use std::path::PathBuf;
 use serde::Deserialize;
 
 pub use crate::stage::Item;
+pub use sweethome3d::MODEL_ROTATION_FIELD;
 
 /// A dataset that cannot be read at all.
 #[derive(Debug, thiserror::Error)]
@@ -49,6 +52,12 @@ pub struct Items {
 pub trait Dataset {
     /// Every item, unfiltered, in a stable order.
     fn items(&self) -> Result<Items, DatasetError>;
+
+    /// Makes the selected items' files readable (after the filters, so only
+    /// what runs is unpacked); an item that cannot be prepared becomes a problem.
+    fn prepare(&self, items: Vec<Item>, _problems: &mut Vec<Problem>) -> Vec<Item> {
+        items
+    }
 }
 
 /// Filters every adapter accepts.
@@ -131,7 +140,7 @@ pub const KINDS: &[&str] = &[
 
 /// Opens the dataset described by a `[dataset]` table (paths already resolved)
 /// and returns its filtered items. `cache` is where adapters that generate or
-/// extract meshes (`builtin`, `sweethome3d`) put them.
+/// extract meshes (`builtin`, `sweethome3d`, `3dcompat` from a zip) put them.
 pub fn load(table: &serde_json::Value, cache: &std::path::Path) -> Result<Items, DatasetError> {
     let serde_json::Value::Object(table) = table else {
         return Err(DatasetError::Config(
@@ -175,11 +184,13 @@ pub fn load(table: &serde_json::Value, cache: &std::path::Path) -> Result<Items,
         "3dcompat" => Box::new(glb_folder::GlbFolder::from_config(
             glb_folder::Flavour::ThreeDCompat,
             own,
+            cache,
             allow_outside_root,
         )?),
         "objaverse" => Box::new(glb_folder::GlbFolder::from_config(
             glb_folder::Flavour::Objaverse,
             own,
+            cache,
             allow_outside_root,
         )?),
         other => {
@@ -205,7 +216,8 @@ pub fn load(table: &serde_json::Value, cache: &std::path::Path) -> Result<Items,
             });
         }
     }
-    items.items = filters.apply(unique);
+    let selected = filters.apply(unique);
+    items.items = adapter.prepare(selected, &mut items.problems);
     Ok(items)
 }
 

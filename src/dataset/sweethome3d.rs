@@ -13,7 +13,7 @@ use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
 
-use super::{Dataset, DatasetError, Item, Items, Problem, check_id, slug};
+use super::{Dataset, DatasetError, Item, Items, Problem, check_id, properties, slug};
 
 /// Where Debian's package installs the libraries.
 pub const DEBIAN_FURNITURE: &str = "/usr/share/sweethome3d/furniture";
@@ -133,63 +133,16 @@ impl SweetHome3d {
         let file = std::fs::File::open(library).map_err(|e| format!("cannot open: {e}"))?;
         let mut archive =
             zip::ZipArchive::new(file).map_err(|e| format!("not a zip archive: {e}"))?;
-        let catalogue = {
-            let mut entry = archive
-                .by_name("PluginFurnitureCatalog.properties")
-                .map_err(|_| "has no `PluginFurnitureCatalog.properties`".to_string())?;
-            let mut text = String::new();
-            entry
-                .read_to_string(&mut text)
-                .map_err(|e| format!("cannot read the catalogue: {e}"))?;
-            text
-        };
-        let properties = parse_properties(&catalogue);
+        let (pieces, problems) = pieces(&mut archive, library, &stem)?;
+        items.problems.extend(problems);
         if !target.join(".complete").exists() {
             extract(&mut archive, &target)?;
         }
-        let mut numbers: Vec<u32> = properties
-            .keys()
-            .filter_map(|k| k.strip_prefix("id#").and_then(|n| n.parse().ok()))
-            .collect();
-        numbers.sort_unstable();
-        for n in numbers {
-            let get = |key: &str| properties.get(&format!("{key}#{n}")).cloned();
-            let Some(catalog_id) = get("id") else {
-                continue;
-            };
-            let Some(model) = get("model") else {
-                items.problems.push(Problem {
-                    item: catalog_id,
-                    message: format!("`{}` has no `model#{n}`", library.display()),
-                });
-                continue;
-            };
-            let id = slug(&catalog_id);
-            if let Err(message) = check_id(&id) {
-                items.problems.push(Problem {
-                    item: catalog_id,
-                    message,
-                });
-                continue;
-            }
-            let mesh = model.trim_start_matches('/').to_string();
-            let name = get("name").unwrap_or_else(|| id.clone());
-            let mut fields = serde_json::Map::new();
-            fields.insert("id".into(), id.clone().into());
-            fields.insert("mesh".into(), mesh.into());
-            fields.insert("object".into(), name.to_lowercase().into());
-            fields.insert("name".into(), name.into());
-            fields.insert("catalog_id".into(), catalog_id.into());
-            fields.insert("library".into(), stem.clone().into());
-            for key in ["category", "creator", "tags", "width", "depth", "height"] {
-                if let Some(value) = get(key) {
-                    fields.insert(key.into(), value.into());
-                }
-            }
+        for mut fields in pieces {
             let prompt = super::render_template(&self.config.prompt, &fields);
             fields.insert("prompt".into(), prompt.into());
             items.items.push(Item {
-                id,
+                id: fields["id"].as_str().unwrap_or_default().to_string(),
                 fields,
                 root: target.clone(),
                 allow_outside_root: self.allow_outside_root,
@@ -197,6 +150,151 @@ impl SweetHome3d {
         }
         Ok(())
     }
+}
+
+/// An item's fields.
+type Fields = serde_json::Map<String, serde_json::Value>;
+
+/// The item fields (all but the prompt) of every piece of a library's
+/// catalogue, as Sweet Home 3D reads them, and the pieces it cannot use.
+fn pieces(
+    archive: &mut zip::ZipArchive<std::fs::File>,
+    library: &Path,
+    stem: &str,
+) -> Result<(Vec<Fields>, Vec<Problem>), String> {
+    let catalogue = {
+        let mut entry = archive
+            .by_name(CATALOGUE)
+            .map_err(|_| format!("has no `{CATALOGUE}`"))?;
+        let mut bytes = Vec::new();
+        entry
+            .read_to_end(&mut bytes)
+            .map_err(|e| format!("cannot read `{CATALOGUE}`: {e}"))?;
+        properties::parse(&properties::decode(&bytes)).map_err(|e| format!("`{CATALOGUE}`, {e}"))?
+    };
+    let mut out = Vec::new();
+    let mut problems = Vec::new();
+    let mut ids = std::collections::BTreeSet::new();
+    // Sweet Home 3D reads `name#1`, `name#2`, ... up to the first missing one.
+    let mut n = 1;
+    while let Some(name) = catalogue.get(&format!("name#{n}")) {
+        match piece(&catalogue, n, name, stem) {
+            Ok(mut fields) => {
+                let model = fields["mesh"].as_str().unwrap_or_default().to_string();
+                if archive.index_for_name(&model).is_none() {
+                    problems.push(Problem {
+                        item: fields["id"].as_str().unwrap_or_default().to_string(),
+                        message: format!(
+                            "`{}`: `model#{n}` names `/{model}`, which the library does not hold",
+                            library.display()
+                        ),
+                    });
+                    n += 1;
+                    continue;
+                }
+                // Pieces without an `id#N` are named by library and name;
+                // homonyms are numbered, as Sweet Home 3D numbers them.
+                if !catalogue.contains_key(&format!("id#{n}")) {
+                    let base = fields["id"].as_str().unwrap_or_default().to_string();
+                    let mut id = base.clone();
+                    let mut k = 1;
+                    while ids.contains(&id) {
+                        k += 1;
+                        id = format!("{base}-{k}");
+                    }
+                    fields.insert("id".into(), id.into());
+                }
+                ids.insert(fields["id"].as_str().unwrap_or_default().to_string());
+                out.push(fields);
+            }
+            Err((item, message)) => problems.push(Problem {
+                item,
+                message: format!("`{}`: {message}", library.display()),
+            }),
+        }
+        n += 1;
+    }
+    let unread: Vec<&str> = catalogue
+        .keys()
+        .filter(|k| {
+            k.strip_prefix("name#")
+                .and_then(|i| i.parse::<u32>().ok())
+                .is_some_and(|i| i > n)
+        })
+        .map(String::as_str)
+        .collect();
+    if !unread.is_empty() {
+        problems.push(Problem {
+            item: library.display().to_string(),
+            message: format!(
+                "`{CATALOGUE}` has no `name#{n}`, so Sweet Home 3D reads no further; {} later piece(s) skipped ({}{})",
+                unread.len(),
+                unread[..unread.len().min(3)].join(", "),
+                if unread.len() > 3 { ", ..." } else { "" }
+            ),
+        });
+    }
+    Ok((out, problems))
+}
+
+/// The catalogue file of a furniture library.
+const CATALOGUE: &str = "PluginFurnitureCatalog.properties";
+
+/// The item fields of piece `n` (named `name`) of a catalogue, or the item it
+/// would have been and why it cannot be used.
+fn piece(
+    catalogue: &BTreeMap<String, String>,
+    n: u32,
+    name: &str,
+    library: &str,
+) -> Result<Fields, (String, String)> {
+    let get = |key: &str| catalogue.get(&format!("{key}#{n}"));
+    let catalog_id = get("id").cloned();
+    let shown = catalog_id
+        .clone()
+        .unwrap_or_else(|| format!("{library}#{name}"));
+    let fail = |message: String| (shown.clone(), message);
+    let id = slug(&shown);
+    check_id(&id).map_err(|e| fail(format!("piece `name#{n}`: {e}")))?;
+    let model = get("model").ok_or_else(|| fail(format!("piece `name#{n}` has no `model#{n}`")))?;
+    let mut fields = serde_json::Map::new();
+    fields.insert("id".into(), id.into());
+    fields.insert("mesh".into(), model.trim_start_matches('/').into());
+    fields.insert("object".into(), name.to_lowercase().into());
+    fields.insert("name".into(), name.into());
+    if let Some(catalog_id) = catalog_id {
+        fields.insert("catalog_id".into(), catalog_id.into());
+    }
+    fields.insert("library".into(), library.into());
+    for key in ["category", "creator", "tags", "width", "depth", "height"] {
+        if let Some(value) = get(key) {
+            fields.insert(key.into(), value.as_str().into());
+        }
+    }
+    if let Some(text) = get("modelRotation") {
+        let rotation = model_rotation(text).ok_or_else(|| {
+            fail(format!(
+                "`modelRotation#{n}` = `{text}` is not a 3x3 matrix (9 numbers separated by spaces)"
+            ))
+        })?;
+        fields.insert(MODEL_ROTATION_FIELD.into(), rotation.to_vec().into());
+    }
+    Ok(fields)
+}
+
+/// The item field holding a piece's `modelRotation`: 9 numbers, the rows of the
+/// matrix Sweet Home 3D applies to the model's points (`p' = M p`) before use.
+pub const MODEL_ROTATION_FIELD: &str = "model_rotation";
+
+/// Parses a `modelRotation#N` value: 9 numbers separated by spaces, row by row
+/// (`DefaultFurnitureCatalog.getModelRotation` reads them into a row-major
+/// `float[3][3]`, which Java3D's `Matrix3f` applies to column vectors).
+fn model_rotation(text: &str) -> Option<[f32; 9]> {
+    let values: Vec<f32> = text
+        .split_whitespace()
+        .map(|w| w.parse::<f32>().ok().filter(|v| v.is_finite()))
+        .collect::<Option<_>>()?;
+    values.try_into().ok()
 }
 
 /// Extracts every regular file of the archive under `target`, refusing entries
@@ -238,84 +336,62 @@ fn extract(archive: &mut zip::ZipArchive<std::fs::File>, target: &Path) -> Resul
     Ok(())
 }
 
-/// Parses Java `.properties` text: `key=value` or `key: value`, `#`/`!`
-/// comments, backslash line continuations and `\uXXXX` escapes.
-pub fn parse_properties(text: &str) -> BTreeMap<String, String> {
-    let mut out = BTreeMap::new();
-    let mut logical = String::new();
-    for raw in text.lines() {
-        let line = raw.trim_start();
-        if logical.is_empty() && (line.starts_with('#') || line.starts_with('!') || line.is_empty())
-        {
-            continue;
-        }
-        let trailing = line.chars().rev().take_while(|&c| c == '\\').count();
-        if trailing % 2 == 1 {
-            logical.push_str(&line[..line.len() - 1]);
-            continue;
-        }
-        logical.push_str(line);
-        let entry = std::mem::take(&mut logical);
-        let split = entry
-            .char_indices()
-            .find(|&(i, c)| (c == '=' || c == ':') && !entry[..i].ends_with('\\'))
-            .map(|(i, _)| i);
-        let (key, value) = match split {
-            Some(i) => (&entry[..i], &entry[i + 1..]),
-            None => (entry.as_str(), ""),
-        };
-        out.insert(unescape(key.trim()), unescape(value.trim_start()));
-    }
-    out
-}
-
-fn unescape(text: &str) -> String {
-    let mut out = String::with_capacity(text.len());
-    let mut chars = text.chars();
-    while let Some(c) = chars.next() {
-        if c != '\\' {
-            out.push(c);
-            continue;
-        }
-        match chars.next() {
-            Some('n') => out.push('\n'),
-            Some('t') => out.push('\t'),
-            Some('u') => {
-                let hex: String = chars.by_ref().take(4).collect();
-                if let Some(ch) = u32::from_str_radix(&hex, 16).ok().and_then(char::from_u32) {
-                    out.push(ch);
-                }
-            }
-            Some(other) => out.push(other),
-            None => {}
-        }
-    }
-    out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn properties_parse_like_java() {
-        let props = parse_properties(
-            "# comment\nid#1=Blend Swap CC-0#armchair\nname#1 = Arm\\u00e9chair\nlong=a \\\n  b\nmodel#1: /x/y.obj\n",
-        );
-        assert_eq!(props["id#1"], "Blend Swap CC-0#armchair");
-        assert_eq!(props["name#1"], "Arméchair");
-        assert_eq!(props["long"], "a b");
-        assert_eq!(props["model#1"], "/x/y.obj");
-    }
-}
-
 #[cfg(test)]
 mod library_tests {
     use super::*;
     use crate::dataset::Dataset;
     use std::io::Write;
 
-    /// A two-model `.sh3f` built from the real Blend Swap files in `shared/data`.
+    /// A catalogue in the real files' encoding (ISO-8859-1) and key spellings:
+    /// the header of KatorLegaz's (its `©` is the byte 0xA9), BlendSwap-CC-0's
+    /// `table` (with its `modelRotation#65`, a real 3x3 matrix, borrowed), a
+    /// piece without `id#N` whose name has a `\u20ac` escape and a Latin-1 `ô`
+    /// (as Scopia's `Bill 10\u20ac` and `Frame Hôi An`), a piece without a
+    /// model, a bad `modelRotation`, and a piece after a gap in the numbering.
+    const CATALOGUE_LATIN1: &[u8] = b"# PluginFurnitureCatalog.properties\r
+#\r
+# 3D models created by various authors\r
+\r
+id=SweetHome3D#TestModels\r
+name=Test catalog\r
+license=Creative Commons Attribution 3.0 United States license  Copyright \xa9 2003-2008 Andrew Kator & Jennifer Legaz\r
+\r
+id#1=Blend Swap CC-0#table\r
+name#1=Table\r
+tags#1=Blend Swap\r
+category#1=Living room\r
+icon#1=/lib/table.png\r
+model#1=/lib/table/table.obj\r
+multiPartModel#1=true\r
+width#1=235\r
+depth#1=100\r
+height#1=73.9\r
+movable#1=true\r
+modelRotation#1=0.99986255 0.016579868 0 -0.016579522 0.9998417 0.0064576734 0 -0.006456786 0.99997914\r
+doorOrWindow#1=false\r
+creator#1=MZiemys\r
+\r
+name#2=Lamp H\xf4i An 10\\u20ac\r
+category  :  Lights\r
+category#2 = Lights \\\r
+    and lamps\r
+model#2=/lib/lamp2/lamp2.obj\r
+\r
+id#3=broken\r
+name#3=No model\r
+\r
+id#4=Blend Swap CC-0#rotated\r
+name#4=Bad rotation\r
+model#4=/lib/table/table.obj\r
+modelRotation#4=1 0 0 0 1 0\r
+\r
+id#6=Blend Swap CC-0#after-gap\r
+name#6=After the gap\r
+model#6=/lib/table/table.obj\r
+";
+
+    /// A `.sh3f` with that catalogue and the real Blend Swap table and lamp
+    /// from `shared/data`, plus an entry that would escape the extraction folder.
     fn library(dir: &Path) -> Option<PathBuf> {
         let data =
             Path::new(env!("CARGO_MANIFEST_DIR")).join("../shared/data/sweethome3d/blendswap-cc-0");
@@ -326,12 +402,8 @@ mod library_tests {
         let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
         let options = zip::write::SimpleFileOptions::default()
             .compression_method(zip::CompressionMethod::Stored);
-        zip.start_file("PluginFurnitureCatalog.properties", options)
-            .unwrap();
-        zip.write_all(
-            b"id=Test\nid#1=Blend Swap CC-0#table\nname#1=Table\ncategory#1=Living room\nmodel#1=/lib/table/table.obj\ncreator#1=x\n\nid#2=Blend Swap CC-0#lamp2\nname#2=Lamp\ncategory#2=Lights\nmodel#2=/lib/lamp2/lamp2.obj\n\nid#3=broken\nname#3=No model\n",
-        )
-        .unwrap();
+        zip.start_file(CATALOGUE, options).unwrap();
+        zip.write_all(CATALOGUE_LATIN1).unwrap();
         for model in ["table", "lamp2"] {
             for entry in std::fs::read_dir(data.join(model)).unwrap().flatten() {
                 let name = format!("lib/{model}/{}", entry.file_name().to_string_lossy());
@@ -347,7 +419,7 @@ mod library_tests {
     }
 
     #[test]
-    fn reads_catalogue_and_extracts_models_safely() {
+    fn reads_a_latin1_catalogue_and_extracts_models_safely() {
         let dir = tempfile::tempdir().unwrap();
         let Some(lib) = library(dir.path()) else {
             eprintln!("skipped: shared/data is not beside the checkout");
@@ -358,16 +430,117 @@ mod library_tests {
             SweetHome3d::from_config(serde_json::json!({ "root": lib }), &cache, false).unwrap();
         let items = dataset.items().unwrap();
         let ids: Vec<&str> = items.items.iter().map(|i| i.id.as_str()).collect();
-        assert_eq!(ids, ["blend-swap-cc-0-table", "blend-swap-cc-0-lamp2"]);
-        assert_eq!(items.problems.len(), 1, "{:?}", items.problems);
+        assert_eq!(ids, ["blend-swap-cc-0-table", "test-lib-lamp-h-i-an-10"]);
         let table = &items.items[0];
         assert_eq!(table.str_field("object"), Some("table"));
         assert_eq!(table.str_field("category"), Some("Living room"));
+        assert_eq!(table.str_field("creator"), Some("MZiemys"));
         assert_eq!(table.str_field("prompt"), Some("a Table, photorealistic"));
+        assert_eq!(
+            table.fields[MODEL_ROTATION_FIELD][4].as_f64().unwrap() as f32,
+            0.9998417
+        );
         let mesh = table.path_field("mesh").unwrap();
         assert!(mesh.is_file(), "{} was not extracted", mesh.display());
         assert!(mesh.with_file_name("table.mtl").is_file());
         assert!(!dir.path().join("evil.txt").exists() && !cache.join("datasets/evil.txt").exists());
+
+        let lamp = &items.items[1];
+        assert_eq!(lamp.str_field("name"), Some("Lamp Hôi An 10€"));
+        assert_eq!(lamp.str_field("category"), Some("Lights and lamps"));
+        assert!(!lamp.fields.contains_key("catalog_id"));
+        assert!(!lamp.fields.contains_key(MODEL_ROTATION_FIELD));
+
+        let problems: Vec<(&str, &str)> = items
+            .problems
+            .iter()
+            .map(|p| (p.item.as_str(), p.message.as_str()))
+            .collect();
+        assert_eq!(problems.len(), 3, "{problems:?}");
+        assert_eq!(problems[0].0, "broken");
+        assert!(problems[0].1.contains("has no `model#3`"), "{problems:?}");
+        assert_eq!(problems[1].0, "Blend Swap CC-0#rotated");
+        assert!(problems[1].1.contains("`modelRotation#4` = `1 0 0 0 1 0`"));
+        assert!(
+            problems[2].1.contains("no `name#5`") && problems[2].1.contains("name#6"),
+            "{problems:?}"
+        );
+    }
+
+    #[test]
+    fn a_malformed_catalogue_names_the_library_and_line() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("Bad.sh3f");
+        let mut zip = zip::ZipWriter::new(std::fs::File::create(&path).unwrap());
+        zip.start_file(CATALOGUE, zip::write::SimpleFileOptions::default())
+            .unwrap();
+        zip.write_all(b"id#1=x\nname#1=Bad \\u20g\n").unwrap();
+        zip.finish().unwrap();
+        let dataset = SweetHome3d::from_config(
+            serde_json::json!({ "root": path }),
+            &dir.path().join("cache"),
+            false,
+        )
+        .unwrap();
+        let items = dataset.items().unwrap();
+        assert!(items.items.is_empty());
+        let message = &items.problems[0].message;
+        assert!(
+            items.problems[0].item.ends_with("Bad.sh3f")
+                && message.contains("PluginFurnitureCatalog.properties")
+                && message.contains("line 2"),
+            "{message}"
+        );
+    }
+
+    #[test]
+    fn model_rotations_are_nine_numbers() {
+        assert_eq!(
+            model_rotation("0 0 1 -1 0 0 0 -1 0"),
+            Some([0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0])
+        );
+        for bad in [
+            "1 0 0 0 1 0 0 0",
+            "1 0 0 0 1 0 0 0 1 0",
+            "1 0 0 0 x 0 0 0 1",
+            "NaN 0 0 0 1 0 0 0 1",
+        ] {
+            assert_eq!(model_rotation(bad), None, "{bad}");
+        }
+    }
+
+    /// Debian's five libraries (`apt-get install sweethome3d-furniture`, which
+    /// CI does): every piece of every catalogue is read, and its model is in
+    /// the library. Only the catalogues are read, nothing is extracted.
+    #[test]
+    fn every_piece_of_the_debian_libraries_is_read() {
+        let root = Path::new(DEBIAN_FURNITURE);
+        if !root.is_dir() {
+            eprintln!("skipped: `{DEBIAN_FURNITURE}` is not installed");
+            return;
+        }
+        let mut counts = Vec::new();
+        for entry in std::fs::read_dir(root).unwrap().flatten() {
+            let path = entry.path();
+            if path.extension().is_none_or(|e| e != "sh3f") {
+                continue;
+            }
+            let stem = path.file_stem().unwrap().to_string_lossy().into_owned();
+            let mut archive = zip::ZipArchive::new(std::fs::File::open(&path).unwrap()).unwrap();
+            let (pieces, problems) = pieces(&mut archive, &path, &stem).unwrap();
+            assert!(problems.is_empty(), "{stem}: {problems:?}");
+            counts.push((stem, pieces.len()));
+        }
+        counts.sort();
+        let expected = [
+            ("BlendSwap-CC-0", 175),
+            ("BlendSwap-CC-BY", 135),
+            ("KatorLegaz", 90),
+            ("Reallusion", 25),
+            ("Scopia", 395),
+        ];
+        let counts: Vec<(&str, usize)> = counts.iter().map(|(s, n)| (s.as_str(), *n)).collect();
+        assert_eq!(counts, expected, "sweethome3d-furniture 1.8's libraries");
     }
 
     #[test]

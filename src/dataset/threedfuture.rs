@@ -8,6 +8,12 @@
 //! `theme`, `material`, where any but `model_id` may be `null`; each model's
 //! folder holds `raw_model.obj`, `normalized_model.obj`, `model.mtl` and
 //! `texture.png`. Records whose mesh is missing are reported and skipped.
+//!
+//! Categories can be compound (`Lounge Chair / Cafe Chair / Office Chair`,
+//! `Corner/Side Table`, `Three-Seat / Multi-seat Sofa`): the item keeps the
+//! category as it is and names the object by one reading of it
+//! ([`category_name`]), which is what the agent and the prompt see. `Others`,
+//! the value for an unknown style or material, becomes empty.
 
 use std::path::{Path, PathBuf};
 
@@ -40,7 +46,51 @@ fn default_info() -> String {
 }
 
 fn default_prompt() -> String {
-    "a {style} {category}, {material}, photorealistic".into()
+    "a {style} {category_name}, {material}, photorealistic".into()
+}
+
+/// One name for a (possibly compound) 3D-FUTURE category: the first of the
+/// alternatives a spaced ` / ` separates, with the shared noun of the last one
+/// added when the first is only a modifier (`Three-Seat / Multi-seat Sofa` ->
+/// `Three-Seat Sofa`); an unspaced `/` joins modifiers of one noun phrase, so
+/// its last alternative is kept (`Corner/Side Table` -> `Side Table`).
+pub fn category_name(category: &str) -> String {
+    let category = category.trim();
+    let (alternatives, spaced): (Vec<&str>, bool) = if category.contains(" / ") {
+        (category.split(" / ").map(str::trim).collect(), true)
+    } else {
+        (category.split('/').map(str::trim).collect(), false)
+    };
+    let alternatives: Vec<&str> = alternatives.into_iter().filter(|a| !a.is_empty()).collect();
+    let (Some(first), Some(last)) = (alternatives.first(), alternatives.last()) else {
+        return category.to_string();
+    };
+    if alternatives.len() == 1 {
+        return first.to_string();
+    }
+    let head = last.split_whitespace().last().unwrap_or(last);
+    let single = !first.contains(' ');
+    if !spaced && single {
+        return last.to_string();
+    }
+    if single && first.contains('-') && !first.eq_ignore_ascii_case(head) {
+        return format!("{first} {head}");
+    }
+    first.to_string()
+}
+
+/// The lower-case object name of a category name, keeping acronyms (`TV Stand` -> `TV stand`).
+fn object_name(name: &str) -> String {
+    name.split_whitespace()
+        .map(|w| {
+            if w.len() > 1 && w.chars().all(|c| c.is_ascii_uppercase()) {
+                w.to_string()
+            } else {
+                w.to_lowercase()
+            }
+        })
+        .collect::<Vec<_>>()
+        .join(" ")
 }
 
 #[derive(Debug, Deserialize)]
@@ -136,8 +186,14 @@ impl Dataset for ThreeDFuture {
             let mut fields = serde_json::Map::new();
             fields.insert("id".into(), record.model_id.clone().into());
             fields.insert("mesh".into(), mesh.into());
-            let category = record.category.clone().unwrap_or_else(|| "object".into());
-            fields.insert("object".into(), category.to_lowercase().into());
+            let name = record
+                .category
+                .as_deref()
+                .map(category_name)
+                .filter(|n| !n.is_empty())
+                .unwrap_or_else(|| "object".into());
+            fields.insert("object".into(), object_name(&name).into());
+            fields.insert("category_name".into(), name.into());
             for (key, value) in [
                 ("category", record.category),
                 ("super_category", record.super_category),
@@ -145,6 +201,7 @@ impl Dataset for ThreeDFuture {
                 ("theme", record.theme),
                 ("material", record.material),
             ] {
+                let value = value.filter(|v| !v.eq_ignore_ascii_case("others"));
                 fields.insert(key.into(), value.unwrap_or_default().into());
             }
             let prompt = render_template(&self.config.prompt, &fields);
@@ -157,5 +214,61 @@ impl Dataset for ThreeDFuture {
             });
         }
         Ok(items)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn compound_categories_get_one_sensible_name() {
+        // Real 3D-FUTURE categories (model_info.json), and what the agent sees.
+        for (category, name, object) in [
+            (
+                "Lounge Chair / Cafe Chair / Office Chair",
+                "Lounge Chair",
+                "lounge chair",
+            ),
+            (
+                "Lounge Chair / Book-chair / Computer Chair",
+                "Lounge Chair",
+                "lounge chair",
+            ),
+            (
+                "Footstool / Sofastool / Bed End Stool / Stool",
+                "Footstool",
+                "footstool",
+            ),
+            (
+                "Three-Seat / Multi-seat Sofa",
+                "Three-Seat Sofa",
+                "three-seat sofa",
+            ),
+            (
+                "Three-Seat / Multi-person sofa",
+                "Three-Seat sofa",
+                "three-seat sofa",
+            ),
+            ("Corner/Side Table", "Side Table", "side table"),
+            (
+                "Sideboard / Side Cabinet / Console Table",
+                "Sideboard",
+                "sideboard",
+            ),
+            (
+                "Drawer Chest / Corner cabinet",
+                "Drawer Chest",
+                "drawer chest",
+            ),
+            ("Bookcase / jewelry Armoire", "Bookcase", "bookcase"),
+            ("TV Stand", "TV Stand", "TV stand"),
+            ("King-size Bed", "King-size Bed", "king-size bed"),
+            ("armchair", "armchair", "armchair"),
+            ("Cabinet/Shelf/Desk", "Desk", "desk"),
+        ] {
+            assert_eq!(category_name(category), name, "{category}");
+            assert_eq!(object_name(name), object, "{category}");
+        }
     }
 }

@@ -45,6 +45,10 @@ pub enum GeometryError {
         value: [f32; 3],
     },
 
+    /// A model rotation that is not invertible (it would flatten the model).
+    #[error("`{}`: the model rotation {rows:?} (rows of a 3x3 matrix) is singular or not finite", path.display())]
+    BadRotation { path: PathBuf, rows: [f32; 9] },
+
     /// Nothing to render: no faces at all, or only degenerate ones.
     #[error("`{}` has no faces{detail}", path.display())]
     NoFaces { path: PathBuf, detail: String },

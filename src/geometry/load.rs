@@ -25,7 +25,9 @@ pub const MAX_PARTS: usize = u16::MAX as usize;
 #[derive(Debug, Clone, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PartBy {
-    /// One part per distinct material name (`usemtl`, glTF material), wherever its faces are.
+    /// One part per distinct material name (`usemtl`, glTF material), wherever
+    /// its faces are; a file with one material but several named groups gets
+    /// one part per group instead.
     #[default]
     Material,
     /// One part per distinct `o`/`g` name (OBJ) or node / mesh name (glTF).
@@ -101,6 +103,11 @@ pub struct LoadOptions {
     pub parts: PartBy,
     /// The source's up axis.
     pub up_axis: UpAxis,
+    /// A 3x3 matrix, row by row, applied to the source points before `up_axis`
+    /// (`p' = M p`): Sweet Home 3D's `modelRotation`, which turns a model that is
+    /// not stored Y-up into Sweet Home 3D's frame. A mirroring matrix also flips
+    /// the faces' winding so they still face out.
+    pub model_rotation: Option<[f32; 9]>,
     /// Vertices closer than this (in the unit box) are merged.
     pub weld_epsilon: f32,
     /// Normals are smoothed across edges whose faces meet at less than this angle (degrees).
@@ -118,6 +125,7 @@ impl Default for LoadOptions {
         LoadOptions {
             parts: PartBy::Material,
             up_axis: UpAxis::PosY,
+            model_rotation: None,
             weld_epsilon: DEFAULT_WELD_EPSILON,
             crease_angle_deg: DEFAULT_CREASE_ANGLE_DEG,
             uv: UvMode::Missing,
@@ -166,7 +174,7 @@ pub fn load(path: &Path, options: &LoadOptions) -> Result<(Mesh, LoadReport), Ge
 
 /// Turns a [`SourceMesh`] into a clean [`Mesh`]; `path` names it in errors.
 pub fn process(
-    source: SourceMesh,
+    mut source: SourceMesh,
     path: &Path,
     options: &LoadOptions,
 ) -> Result<(Mesh, LoadReport), GeometryError> {
@@ -203,10 +211,29 @@ pub fn process(
     }
 
     // Parts, named in order of first use.
-    let (part_of_triangle, part_names, part_info) = assign_parts(&source, path, &options.parts)?;
+    let (part_of_triangle, part_names, part_info) =
+        assign_parts(&source, path, &options.parts, &mut warnings)?;
 
     // Orientation and normalisation, from the vertices faces actually use.
-    let rotation = options.up_axis.to_y_up();
+    let mut rotation = options.up_axis.to_y_up();
+    if let Some(rows) = options.model_rotation {
+        let model = Mat3::from_cols_array(&rows).transpose();
+        if !(model.is_finite() && model.determinant().abs() > 1e-6) {
+            return Err(GeometryError::BadRotation {
+                path: path.to_owned(),
+                rows,
+            });
+        }
+        if model.determinant() < 0.0 {
+            for tri in &mut source.triangles {
+                tri.swap(1, 2);
+            }
+            for uvs in source.corner_uvs.iter_mut().flatten() {
+                uvs.swap(1, 2);
+            }
+        }
+        rotation *= model;
+    }
     let rotated: Vec<Vec3> = source.positions.iter().map(|&p| rotation * p).collect();
     let used = source
         .triangles
@@ -378,6 +405,7 @@ fn assign_parts(
     source: &SourceMesh,
     path: &Path,
     by: &PartBy,
+    warnings: &mut Vec<String>,
 ) -> Result<PartAssignment, GeometryError> {
     let material_info = |m: u32| {
         source
@@ -387,6 +415,30 @@ fn assign_parts(
             .unwrap_or_default()
     };
     match by {
+        // One material shared by several named groups (3D-FUTURE's raw OBJs:
+        // `g solid_001`, `g glass_001` under one `usemtl wire_...`): the groups
+        // are the only parts the file has, so they are used.
+        PartBy::Material
+            if source.material_names.len() == 1
+                && source.group_names.len() > 1
+                && source
+                    .group_names
+                    .iter()
+                    .any(|g| g != super::obj::DEFAULT_NAME) =>
+        {
+            warnings.push(format!(
+                "`{}` has one material (`{}`) for {} groups: one part per group",
+                path.display(),
+                source.material_names[0],
+                source.group_names.len()
+            ));
+            let info = material_info(0);
+            Ok((
+                source.groups.clone(),
+                source.group_names.clone(),
+                vec![info; source.group_names.len()],
+            ))
+        }
         PartBy::Material => Ok((
             source.materials.clone(),
             source.material_names.clone(),
@@ -695,6 +747,92 @@ mod tests {
         );
         let err = load(Path::new("chair.fbx"), &LoadOptions::default()).unwrap_err();
         assert!(matches!(err, GeometryError::UnsupportedFormat { .. }));
+    }
+
+    /// A tetrahedron's signed volume from its outward-wound faces (positive).
+    fn signed_volume(mesh: &Mesh) -> f32 {
+        mesh.triangles
+            .iter()
+            .map(|t| {
+                let [a, b, c] = t.map(|i| mesh.positions[i as usize]);
+                a.dot(b.cross(c)) / 6.0
+            })
+            .sum()
+    }
+
+    #[test]
+    fn model_rotation_applies_before_up_axis_and_keeps_faces_outward() {
+        // A tetrahedron 4 long along X, wound outward.
+        let tetra = || {
+            soup(
+                &[
+                    [0.0, 0.0, 0.0],
+                    [4.0, 0.0, 0.0],
+                    [0.0, 1.0, 0.0],
+                    [0.0, 0.0, 1.0],
+                ],
+                &[[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]],
+                &[0, 0, 0, 0],
+                &["m"],
+            )
+        };
+        let (plain, _) = process(tetra(), Path::new("t.obj"), &LoadOptions::default()).unwrap();
+        assert!(signed_volume(&plain) > 0.0);
+        // Sweet Home 3D's `modelRotation#69` of Scopia, rows `0 0 1 / -1 0 0 / 0 -1 0`:
+        // p' = (z, -x, -y), so the long X side becomes the (negative) Y side.
+        let options = LoadOptions {
+            model_rotation: Some([0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, -1.0, 0.0]),
+            ..Default::default()
+        };
+        let (rotated, report) = process(tetra(), Path::new("t.obj"), &options).unwrap();
+        let size = report.source_bounds.extent();
+        assert!((size - Vec3::new(1.0, 4.0, 1.0)).length() < 1e-5, "{size}");
+        assert!(signed_volume(&rotated) > 0.0);
+        // Then the up axis: +Z up turns source Y into -Z.
+        let options = LoadOptions {
+            up_axis: UpAxis::PosZ,
+            ..options
+        };
+        let (_, report) = process(tetra(), Path::new("t.obj"), &options).unwrap();
+        assert!((report.source_bounds.extent() - Vec3::new(1.0, 1.0, 4.0)).length() < 1e-5);
+        // A mirror flips the winding back, so faces still face out.
+        let mirror = LoadOptions {
+            model_rotation: Some([-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]),
+            ..Default::default()
+        };
+        let (mirrored, _) = process(tetra(), Path::new("t.obj"), &mirror).unwrap();
+        assert!(signed_volume(&mirrored) > 0.0);
+        let singular = LoadOptions {
+            model_rotation: Some([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0]),
+            ..Default::default()
+        };
+        let err = process(tetra(), Path::new("t.obj"), &singular).unwrap_err();
+        assert!(err.to_string().contains("singular"), "{err}");
+    }
+
+    #[test]
+    fn one_material_over_named_groups_gives_one_part_per_group() {
+        // 3D-FUTURE's OBJ style: unnamed groups sharing one `wire_` material.
+        let text = "mtllib model.mtl\nv 0 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\ng solid_001\nusemtl wire_153228184\nf 1 3 2\nf 1 2 4\ng glass_001\nf 1 4 3\nf 2 3 4\n";
+        let source =
+            super::super::obj::parse_obj(text.as_bytes(), Path::new("raw_model.obj")).unwrap();
+        let (mesh, report) =
+            process(source, Path::new("raw_model.obj"), &LoadOptions::default()).unwrap();
+        let names: Vec<&str> = mesh.parts.iter().map(|p| p.name.as_str()).collect();
+        assert_eq!(names, ["solid_001", "glass_001"]);
+        assert!(
+            report
+                .warnings
+                .iter()
+                .any(|w| w.contains("one material (`wire_153228184`) for 2 groups")),
+            "{:?}",
+            report.warnings
+        );
+        // With one material and no groups, one part stays one part.
+        let text = "v 0 0 0\nv 1 0 0\nv 0 1 0\nusemtl wire_1\nf 1 2 3\n";
+        let source = super::super::obj::parse_obj(text.as_bytes(), Path::new("m.obj")).unwrap();
+        let (mesh, _) = process(source, Path::new("m.obj"), &LoadOptions::default()).unwrap();
+        assert_eq!(mesh.parts.len(), 1);
     }
 }
 

@@ -53,6 +53,10 @@ crate::stage_params! {
         pub labels_field: String = "labels".to_string(),
         /// The source's up axis (`+y`, `-y`, `+x`, `-x`, `+z`, `-z`); it becomes +Y.
         pub up_axis: UpAxis = UpAxis::PosY,
+        /// The item field that may hold a 3x3 matrix (9 numbers, row by row)
+        /// applied to the model before `up_axis`, such as Sweet Home 3D's
+        /// `modelRotation`; items without the field are not rotated.
+        pub rotation_field: String = crate::dataset::MODEL_ROTATION_FIELD.to_string(),
         /// Vertices closer than this (in the unit box) are welded.
         pub weld_epsilon: f32 = DEFAULT_WELD_EPSILON,
         /// Normals are smooth across edges sharper than this angle, in degrees.
@@ -75,9 +79,21 @@ impl MeshLoadParams {
             PartsFrom::Group => PartBy::Group,
             PartsFrom::Labels => PartBy::Labels(item.path_field(&self.labels_field)?),
         };
+        let model_rotation = match item.fields.get(&self.rotation_field) {
+            None | Some(serde_json::Value::Null) => None,
+            Some(value) => Some(
+                serde_json::from_value::<[f32; 9]>(value.clone()).map_err(|_| {
+                    StageError::input(format!(
+                        "item `{}`: field `{}` = {value} should be 9 numbers (a 3x3 matrix, row by row)",
+                        item.id, self.rotation_field
+                    ))
+                })?,
+            ),
+        };
         Ok(LoadOptions {
             parts,
             up_axis: self.up_axis,
+            model_rotation,
             weld_epsilon: self.weld_epsilon,
             crease_angle_deg: self.crease_angle,
             uv: self.uv,
@@ -94,7 +110,7 @@ impl StageKind for MeshLoad {
     type Params = MeshLoadParams;
     const KIND: &'static str = "mesh.load";
     const VERSION: u32 = 1;
-    const DOC: &'static str = "Reads the item's mesh (OBJ/MTL with tobj, glTF/GLB with node transforms) into parts (by material, group or a per-face label file), normalises it into the unit box centred at the origin (Y up), welds vertices, drops degenerate triangles, smooths normals up to a crease angle and gives parts without UVs Smart UV Project UVs (66 degree angle limit, section 3.4). Outputs `mesh` (compact binary mesh) and `summary` (JSON: parts, triangle counts, areas, UVs, bounds, warnings).";
+    const DOC: &'static str = "Reads the item's mesh (OBJ/MTL with tobj, glTF/GLB with node transforms) into parts (by material, group or a per-face label file), applies the item's model rotation if it has one (Sweet Home 3D's `modelRotation`), normalises it into the unit box centred at the origin (Y up), welds vertices, drops degenerate triangles, smooths normals up to a crease angle and gives parts without UVs Smart UV Project UVs (66 degree angle limit, section 3.4). Outputs `mesh` (compact binary mesh) and `summary` (JSON: parts, triangle counts, areas, UVs, bounds, warnings).";
 
     fn inputs(_: &Self::Params) -> Option<Vec<Port>> {
         Some(Vec::new())
@@ -116,7 +132,7 @@ impl StageKind for MeshLoad {
     }
 
     fn item_fields(params: &Self::Params) -> Vec<String> {
-        let mut fields = vec![params.field.clone()];
+        let mut fields = vec![params.field.clone(), params.rotation_field.clone()];
         if params.parts == PartsFrom::Labels {
             fields.push(params.labels_field.clone());
         }

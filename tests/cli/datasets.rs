@@ -9,10 +9,12 @@
 //!   super-category, category, style, theme, material}`, `null` allowed) and
 //!   `<root>/<model_id>/{raw_model.obj, normalized_model.obj, model.mtl}`
 //!   plus the textures the MTL names;
-//! - 3DCoMPaT++: `models/<XX_YYY>.glb` (XX: hex class index into
-//!   `metadata/classes.json`), one glTF node per part named by the part, all
-//!   sharing a placeholder material; the original release's 36-character ids
-//!   with `labels.json` and `part_material_map.json`;
+//! - 3DCoMPaT++: `3DCoMPaT_ZIP.zip` with `models/<XX_YYY>.gltf` (XX: hex
+//!   class index into `metadata/classes.json`, 42 classes), one glTF node per
+//!   part named by the part, embedded or external buffers, per-part
+//!   placeholder images; `pm_map_fine.json` with lists of categories. The
+//!   original release: `raw_models.zip` with `<36-character id>.glb`, 43
+//!   classes, `labels.json` and `part_material_map.json` (strings);
 //! - Objaverse: `glbs/000-023/<uid>.glb` and `annotations.json` =
 //!   `uid -> {uid, name, tags: [{name, slug}], categories: [{name, slug}], ...}`.
 
@@ -63,13 +65,50 @@ fn obj_bounds(text: &str) -> ([f64; 3], [f64; 3]) {
     (lo, hi)
 }
 
+/// A furniture OBJ rewritten the way 3D-FUTURE's OBJs are: no `o` names,
+/// unnamed `g solid_NNN` groups where the source switched material, and one
+/// shared `usemtl wire_RRRGGGBBB` (the appearance is in `texture.png`).
+fn future_style(text: &str) -> String {
+    let mut out = String::new();
+    let mut groups: Vec<String> = Vec::new();
+    let mut wire = false;
+    for line in text.lines() {
+        if line.starts_with("o ") || line.starts_with("g ") {
+            continue;
+        }
+        if let Some(material) = line.strip_prefix("usemtl ") {
+            let k = groups
+                .iter()
+                .position(|g| g == material)
+                .unwrap_or_else(|| {
+                    groups.push(material.to_string());
+                    groups.len() - 1
+                });
+            out.push_str(&format!("g solid_{:03}\n", k + 1));
+            if !wire {
+                out.push_str("usemtl wire_153228184\n");
+                wire = true;
+            }
+            continue;
+        }
+        out.push_str(line);
+        out.push('\n');
+    }
+    out
+}
+
 /// One 3D-FUTURE model folder from a furniture OBJ: `raw_model.obj` in the
 /// source units, `normalized_model.obj` centred in a unit box (as the
-/// released normalised models are), `model.mtl` and its textures.
-fn future_model(root: &Path, id: &str, model: &str) {
+/// released normalised models are), `model.mtl` and its textures. With
+/// `future_obj`, the OBJs are in 3D-FUTURE's own style ([`future_style`]) and
+/// the MTL names one `wire_` material whose `map_Kd` is `texture.png`.
+fn future_model(root: &Path, id: &str, model: &str, future_obj: bool) {
     let dir = root.join(id);
     std::fs::create_dir_all(&dir).unwrap();
-    let text = std::fs::read_to_string(obj_of(model)).unwrap();
+    let mut text = std::fs::read_to_string(obj_of(model)).unwrap();
+    if future_obj {
+        text = future_style(&text);
+    }
     std::fs::write(dir.join("raw_model.obj"), map_vertices(&text, |v| v)).unwrap();
     let (lo, hi) = obj_bounds(&text);
     let centre: Vec<f64> = (0..3).map(|k| 0.5 * (lo[k] + hi[k])).collect();
@@ -78,31 +117,56 @@ fn future_model(root: &Path, id: &str, model: &str) {
     std::fs::write(dir.join("normalized_model.obj"), normalized).unwrap();
     let mtl_name = format!("{model}.mtl");
     let mtl = std::fs::read_to_string(furniture().join(model).join(&mtl_name)).unwrap();
+    let mut textures = Vec::new();
     for line in mtl.lines() {
         if let Some(texture) = line.trim().strip_prefix("map_Kd ") {
-            std::fs::copy(
-                furniture().join(model).join(texture.trim()),
-                dir.join(texture.trim()),
-            )
-            .unwrap();
+            textures.push(texture.trim().to_string());
         }
+    }
+    if future_obj {
+        std::fs::copy(
+            furniture().join(model).join(&textures[0]),
+            dir.join("texture.png"),
+        )
+        .unwrap();
+        std::fs::write(
+            dir.join("model.mtl"),
+            "newmtl wire_153228184\nKa 0.6 0.89 0.72\nKd 0.6 0.89 0.72\nmap_Kd texture.png\n",
+        )
+        .unwrap();
+        return;
+    }
+    for texture in textures {
+        std::fs::copy(furniture().join(model).join(&texture), dir.join(&texture)).unwrap();
     }
     std::fs::write(dir.join("model.mtl"), mtl).unwrap();
 }
 
-/// A 3D-FUTURE folder with three models (one with a `null` theme) and a
-/// record whose folder is missing.
+/// A 3D-FUTURE folder with three models (the chair in 3D-FUTURE's own OBJ
+/// style, with a compound category and the `Others` material; the table with
+/// a `null` theme) and a record whose folder is missing.
 fn future_fixture(root: &Path) {
     future_model(
         root,
         "0a1b2c3d-chair-4e5f-8a9b-000000000001",
         "chairWithCushion",
+        true,
     );
-    future_model(root, "0a1b2c3d-table-4e5f-8a9b-000000000002", "table");
-    future_model(root, "0a1b2c3d-lamp0-4e5f-8a9b-000000000003", "lamp2");
+    future_model(
+        root,
+        "0a1b2c3d-table-4e5f-8a9b-000000000002",
+        "table",
+        false,
+    );
+    future_model(
+        root,
+        "0a1b2c3d-lamp0-4e5f-8a9b-000000000003",
+        "lamp2",
+        false,
+    );
     let info = json!([
         {"model_id": "0a1b2c3d-chair-4e5f-8a9b-000000000001", "style": "Modern", "theme": "Texture Mark",
-         "material": "Solid Wood", "category": "Dining Chair", "super-category": "Chair"},
+         "material": "Others", "category": "Lounge Chair / Cafe Chair / Office Chair", "super-category": "Chair"},
         {"model_id": "0a1b2c3d-table-4e5f-8a9b-000000000002", "style": "Nordic", "theme": null,
          "material": "Wood", "category": "Dining Table", "super-category": "Table"},
         {"model_id": "0a1b2c3d-lamp0-4e5f-8a9b-000000000003", "style": "Industrial", "theme": "Smooth Net",
@@ -166,8 +230,9 @@ fn obj_by_material(path: &Path) -> Vec<(String, Primitive)> {
     groups.into_iter().collect()
 }
 
-/// Writes a GLB: one node and mesh per `Node`, materials named `materials`.
-fn write_glb(path: &Path, nodes: &[Node], materials: &[&str]) {
+/// A glTF document with one node and mesh per `Node`, materials named
+/// `materials` (`None`: unnamed), and its one binary buffer (no `uri` yet).
+fn gltf_document(nodes: &[Node], materials: &[Option<&str>]) -> (Value, Vec<u8>) {
     let mut bin: Vec<u8> = Vec::new();
     let mut views = Vec::new();
     let mut accessors = Vec::new();
@@ -240,11 +305,18 @@ fn write_glb(path: &Path, nodes: &[Node], materials: &[&str]) {
         "scenes": [{"nodes": (0..nodes.len()).collect::<Vec<_>>()}],
         "nodes": nodes.iter().enumerate().map(|(i, n)| json!({"name": n.name, "mesh": i})).collect::<Vec<_>>(),
         "meshes": meshes,
-        "materials": materials.iter().map(|m| json!({"name": m})).collect::<Vec<_>>(),
+        "materials": materials.iter().map(|m| m.map_or_else(|| json!({}), |m| json!({"name": m}))).collect::<Vec<_>>(),
         "accessors": accessors,
         "bufferViews": views,
         "buffers": [{"byteLength": bin.len()}],
     });
+    (doc, bin)
+}
+
+/// Writes a GLB: one node and mesh per `Node`, materials named `materials`.
+fn write_glb(path: &Path, nodes: &[Node], materials: &[&str]) {
+    let named: Vec<Option<&str>> = materials.iter().map(|m| Some(*m)).collect();
+    let (doc, bin) = gltf_document(nodes, &named);
     let mut text = serde_json::to_vec(&doc).unwrap();
     while !text.len().is_multiple_of(4) {
         text.push(b' ');
@@ -317,62 +389,224 @@ const COMPAT_CLASSES: [&str; 42] = [
     "vase",
 ];
 
-/// A 3DCoMPaT shape: the furniture's materials renamed to part names, one
-/// node per part, every primitive on the same placeholder material.
-fn compat_shape(path: &Path, model: &str, parts: &[(&str, &str)]) {
-    let nodes = obj_by_material(&obj_of(model))
+/// The original 3DCoMPaT's `metadata/classes.json` (43 classes, spaced names, with `rug`).
+const COMPAT_V1_CLASSES: [&str; 43] = [
+    "airplane",
+    "bags",
+    "basket",
+    "bbq grill",
+    "bed",
+    "bench",
+    "bicycle",
+    "bird house",
+    "boat",
+    "cabinet",
+    "candle holder",
+    "car",
+    "chair",
+    "clock",
+    "coat racks",
+    "curtains",
+    "dishwasher",
+    "dresser",
+    "fans",
+    "faucets",
+    "garbage bin",
+    "gazebos",
+    "jug",
+    "ladder",
+    "lamp",
+    "love seat",
+    "ottoman",
+    "parasol",
+    "planter",
+    "rug",
+    "shelf",
+    "shower",
+    "sinks",
+    "skateboard",
+    "sofa",
+    "sports table",
+    "stool",
+    "sun loungers",
+    "table",
+    "toilet",
+    "tray",
+    "trolley",
+    "vase",
+];
+
+/// A 3DCoMPaT shape's nodes: the furniture's materials renamed to part
+/// names, one node per part, each part on its own unnamed material (whose
+/// texture the release's loader swaps per style).
+fn compat_nodes(model: &str, parts: &[(&str, &str)]) -> Vec<Node> {
+    obj_by_material(&obj_of(model))
         .into_iter()
-        .map(|(material, primitive)| {
+        .enumerate()
+        .map(|(k, (material, mut primitive))| {
             let name = parts
                 .iter()
                 .find(|(m, _)| *m == material)
                 .map(|(_, p)| p.to_string())
                 .unwrap_or_else(|| panic!("no part name for material `{material}`"));
+            primitive.material = k;
             Node {
                 name,
                 primitives: vec![primitive],
             }
         })
-        .collect::<Vec<_>>();
-    write_glb(path, &nodes, &["placeholder"]);
+        .collect()
 }
 
-const COMPAT_V1_ID: &str = "deadb33f-0000-4a4a-b33f-0123456789ab";
+/// A 3DCoMPaT++ `models/<id>.gltf`: JSON with the buffer embedded as a
+/// `data:` URI, or (`external`) in `<id>.bin` beside it; one placeholder image
+/// per part, named by the part (what `utils3D/gltf.py` rewrites per style).
+/// Returns the files written, relative to `dir`.
+fn write_compat_gltf(dir: &Path, id: &str, nodes: &[Node], external: bool) -> Vec<String> {
+    use base64::Engine as _;
+    let unnamed = vec![None; nodes.len()];
+    let (mut doc, bin) = gltf_document(nodes, &unnamed);
+    let mut written = vec![format!("{id}.gltf")];
+    if external {
+        doc["buffers"][0]["uri"] = json!(format!("{id}.bin"));
+        std::fs::write(dir.join(format!("{id}.bin")), &bin).unwrap();
+        written.push(format!("{id}.bin"));
+    } else {
+        doc["buffers"][0]["uri"] = json!(format!(
+            "data:application/octet-stream;base64,{}",
+            base64::engine::general_purpose::STANDARD.encode(&bin)
+        ));
+    }
+    doc["images"] = json!(
+        nodes
+            .iter()
+            .map(|n| json!({"name": n.name, "uri": "albedo"}))
+            .collect::<Vec<_>>()
+    );
+    doc["textures"] = json!(
+        (0..nodes.len())
+            .map(|i| json!({"source": i}))
+            .collect::<Vec<_>>()
+    );
+    doc["materials"] = json!(
+        (0..nodes.len())
+            .map(|i| json!({"pbrMetallicRoughness": {"baseColorTexture": {"index": i}}}))
+            .collect::<Vec<_>>()
+    );
+    std::fs::write(
+        dir.join(format!("{id}.gltf")),
+        serde_json::to_vec_pretty(&doc).unwrap(),
+    )
+    .unwrap();
+    written
+}
 
-/// 3DCoMPaT: two 3DCoMPaT++ shapes (`0c_` chair, `25_` table) and one of the
-/// original release (a 36-character id classed by `labels.json`, its parts'
-/// materials in `part_material_map.json`), plus an unclassifiable file.
-fn compat_fixture(root: &Path) -> PathBuf {
-    let models = root.join("models");
-    compat_shape(
-        &models.join("0c_01a.glb"),
-        "chairWithCushion",
-        &[
-            ("BlackPlastic", "glides"),
-            ("ChairWood", "frame"),
-            ("Cloth", "seat_cushion"),
-        ],
-    );
-    compat_shape(
-        &models.join("25_003.glb"),
-        "table",
-        &[("TableTop", "top"), ("TableFeet", "leg")],
-    );
-    compat_shape(
-        &models.join(format!("{COMPAT_V1_ID}.glb")),
-        "lamp2",
-        &[("Chandelier", "base"), ("Lamp", "shade"), ("Glass", "bulb")],
-    );
-    compat_shape(
-        &models.join("stray.glb"),
-        "table",
-        &[("TableTop", "top"), ("TableFeet", "leg")],
-    );
+/// Writes a zip of `files` (paths relative to `dir`, stored under the same names).
+fn write_zip(path: &Path, dir: &Path, files: &[String]) {
+    let mut zip = zip::ZipWriter::new(std::fs::File::create(path).unwrap());
+    let options = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Deflated);
+    for file in files {
+        zip.start_file(file.as_str(), options).unwrap();
+        zip.write_all(&std::fs::read(dir.join(file)).unwrap())
+            .unwrap();
+    }
+    zip.finish().unwrap();
+}
+
+/// The chair's parts (fine 3DCoMPaT++ names) by the furniture's materials.
+const CHAIR_PARTS: [(&str, &str); 3] = [
+    ("BlackPlastic", "glides"),
+    ("ChairWood", "frame"),
+    ("Cloth", "seat_cushion"),
+];
+const TABLE_PARTS: [(&str, &str); 2] = [("TableTop", "top"), ("TableFeet", "leg")];
+
+/// 3DCoMPaT++ as distributed: `3DCoMPaT_ZIP.zip` holding `models/0c_01a.gltf`
+/// (a chair, class 0x0c; buffer embedded), `models/25_003.gltf` (a table,
+/// class 0x25; buffer in `models/25_003.bin`), `models/stray.gltf` (no class)
+/// and `textures_map.json`; the same tree unzipped in `<root>/unzipped`; and
+/// the repository's `metadata/` with the 42 classes and `pm_map_fine.json` /
+/// `pm_map_coarse.json` (lists of material categories). Returns
+/// `(zip, unzipped models folder, metadata)`.
+fn compat_v2_fixture(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let tree = root.join("unzipped");
+    let models = tree.join("models");
+    std::fs::create_dir_all(&models).unwrap();
+    let mut files = Vec::new();
+    for (id, model, parts, external) in [
+        ("0c_01a", "chairWithCushion", &CHAIR_PARTS[..], false),
+        ("25_003", "table", &TABLE_PARTS[..], true),
+        ("stray", "table", &TABLE_PARTS[..], false),
+    ] {
+        for file in write_compat_gltf(&models, id, &compat_nodes(model, parts), external) {
+            files.push(format!("models/{file}"));
+        }
+    }
+    std::fs::write(
+        tree.join("textures_map.json"),
+        json!({"placeholder": {"albedo": ["textures/placeholder/albedo.png", ".png"]}}).to_string(),
+    )
+    .unwrap();
+    files.push("textures_map.json".into());
+    let zip = root.join("3DCoMPaT_ZIP.zip");
+    write_zip(&zip, &tree, &files);
+
     let metadata = root.join("metadata");
     std::fs::create_dir_all(&metadata).unwrap();
     std::fs::write(
         metadata.join("classes.json"),
-        json!(COMPAT_CLASSES.to_vec()).to_string(),
+        serde_json::to_string_pretty(&json!(COMPAT_CLASSES.to_vec())).unwrap(),
+    )
+    .unwrap();
+    let fine = json!({
+        "0c_01a": {"glides": ["plastic"], "frame": ["wood", "metal"], "seat_cushion": ["fabric", "leather"]},
+        "25_003": {"top": ["wood", "marble"], "leg": ["metal"]},
+    });
+    std::fs::write(
+        metadata.join("pm_map_fine.json"),
+        serde_json::to_string_pretty(&fine).unwrap(),
+    )
+    .unwrap();
+    let coarse = json!({
+        "0c_01a": {"leg": ["plastic", "wood", "metal"], "seat": ["fabric", "leather"]},
+        "25_003": {"top": ["wood", "marble"], "leg": ["metal"]},
+    });
+    std::fs::write(
+        metadata.join("pm_map_coarse.json"),
+        serde_json::to_string_pretty(&coarse).unwrap(),
+    )
+    .unwrap();
+    (zip, models, metadata)
+}
+
+const COMPAT_V1_ID: &str = "deadb33f-0000-4a4a-b33f-0123456789ab";
+
+/// The original 3DCoMPaT: `raw_models.zip` with `<36-character id>.glb` at its
+/// root (a lamp, class 24 in `labels.json`), the same GLB unzipped in
+/// `<root>/raw_models`, and `metadata/` with the 43 classes, `labels.json`
+/// and `part_material_map.json` (one category string per part). Returns
+/// `(zip, folder, metadata)`.
+fn compat_v1_fixture(root: &Path) -> (PathBuf, PathBuf, PathBuf) {
+    let folder = root.join("raw_models");
+    let glb = format!("{COMPAT_V1_ID}.glb");
+    let mut nodes = compat_nodes(
+        "lamp2",
+        &[("Chandelier", "base"), ("Lamp", "shade"), ("Glass", "bulb")],
+    );
+    for node in &mut nodes {
+        for primitive in &mut node.primitives {
+            primitive.material = 0;
+        }
+    }
+    write_glb(&folder.join(&glb), &nodes, &["placeholder"]);
+    let zip = root.join("raw_models.zip");
+    write_zip(&zip, &folder, &[glb]);
+    let metadata = root.join("metadata");
+    std::fs::create_dir_all(&metadata).unwrap();
+    std::fs::write(
+        metadata.join("classes.json"),
+        json!(COMPAT_V1_CLASSES.to_vec()).to_string(),
     )
     .unwrap();
     std::fs::write(
@@ -385,7 +619,7 @@ fn compat_fixture(root: &Path) -> PathBuf {
         json!({ COMPAT_V1_ID: {"base": "metal", "shade": "fabric", "bulb": "glass"} }).to_string(),
     )
     .unwrap();
-    metadata
+    (zip, folder, metadata)
 }
 
 // ---------------------------------------------------------------- Objaverse
@@ -436,7 +670,11 @@ fn objaverse_fixture(root: &Path) -> PathBuf {
 
 // ---------------------------------------------------------------- Sweet Home 3D
 
-/// A `BlendSwap-CC-0.sh3f` with the table and the lamp.
+/// A `.sh3f` with the table and the lamp: its catalogue copies the real
+/// `BlendSwap-CC-0.sh3f` entries (`id#134`, `id#121`, renumbered 1 and 2),
+/// in the real files' encoding, ISO-8859-1 (the `©` of the license line is the
+/// byte 0xA9, as in `KatorLegaz.sh3f`), with CRLF line ends, a `\u20ac`
+/// escape and a real `modelRotation` (BlendSwap-CC-0's `#65`) on the table.
 fn sweethome3d_fixture(dir: &Path) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     let path = dir.join("BlendSwap-CC-0.sh3f");
@@ -445,8 +683,57 @@ fn sweethome3d_fixture(dir: &Path) -> PathBuf {
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     zip.start_file("PluginFurnitureCatalog.properties", options)
         .unwrap();
-    zip.write_all(b"id=BlendSwap-CC-0\nid#1=Blend Swap CC-0#table\nname#1=Table\ncategory#1=Living room\nmodel#1=/table/table.obj\n\nid#2=Blend Swap CC-0#lamp2\nname#2=Lamp\ncategory#2=Lights\nmodel#2=/lamp2/lamp2.obj\n")
-        .unwrap();
+    let catalogue: &[u8] = b"# PluginFurnitureCatalog.properties\r
+#\r
+# 3D models created by various authors, available from http://www.blendswap.com under CC-0 license,\r
+# cleaned and converted to OBJ format by Emmanuel Puybaret\r
+\r
+id=SweetHome3D#BlendSwap-CC-0-Models\r
+name=Blend Swap CC-0\r
+description=Blend Swap models Public domain, 2 pieces for 10\\u20ac\r
+version=1.8\r
+license=Public domain  Copyright \xa9 Emmanuel Puybaret\r
+provider=www.sweethome3d.com\r
+\r
+id#1=Blend Swap CC-0#table\r
+name#1=Table\r
+tags#1=Blend Swap\r
+creationDate#1=2019-07-02\r
+category#1=Living room\r
+icon#1=/table.png\r
+model#1=/table/table.obj\r
+multiPartModel#1=true\r
+width#1=235\r
+depth#1=100\r
+height#1=73.9\r
+movable#1=true\r
+modelRotation#1=0.99986255 0.016579868 0 -0.016579522 0.9998417 0.0064576734 0 -0.006456786 0.99997914\r
+doorOrWindow#1=false\r
+creator#1=MZiemys\r
+\r
+id#2=Blend Swap CC-0#lamp2\r
+name#2=Lamp\r
+tags#2=Blend Swap\r
+creationDate#2=2019-07-02\r
+category#2=Lights\r
+icon#2=/lamp2.png\r
+model#2=/lamp2/lamp2.obj\r
+multiPartModel#2=true\r
+width#2=53.4\r
+depth#2=51.3\r
+height#2=63.4\r
+dropOnTopElevation#2=-1\r
+movable#2=true\r
+doorOrWindow#2=false\r
+lightSourceX#2=5 13.2 40 48.6 26.7\r
+lightSourceY#2=20.7 46.3 46.3 20.7 4.9\r
+lightSourceZ#2=21.4 21.4 21.4 21.4 21.4\r
+lightSourceColor#2=#443D2C #443D2C #443D2C #443D2C #443D2C\r
+lightSourceDiameter#2=5 5 5 5 5\r
+elevation#2=186.6\r
+creator#2=Megeon\r
+";
+    zip.write_all(catalogue).unwrap();
     for model in ["table", "lamp2"] {
         for entry in std::fs::read_dir(furniture().join(model))
             .unwrap()
@@ -597,6 +884,14 @@ fn threedfuture_fixture_loads_through_its_adapter_and_the_cli() {
         "0a1b2c3d-gone0-4e5f-8a9b-000000000004"
     );
     assert!(items.problems[0].message.contains("normalized_model.obj"));
+    let chair = &items.items[0];
+    assert_eq!(
+        field(chair, "category"),
+        "Lounge Chair / Cafe Chair / Office Chair"
+    );
+    assert_eq!(field(chair, "category_name"), "Lounge Chair");
+    assert_eq!(field(chair, "object"), "lounge chair");
+    assert_eq!(field(chair, "material"), "", "`Others` is no material");
     let table = &items.items[1];
     assert_eq!(field(table, "object"), "dining table");
     assert_eq!(field(table, "super_category"), "Table");
@@ -631,47 +926,89 @@ fn threedfuture_fixture_loads_through_its_adapter_and_the_cli() {
     );
     let seen = run_small(&project, &["0a1b2c3d-gone0-4e5f-8a9b-000000000004"]);
     let (parts, views, fields) = &seen["0a1b2c3d-chair-4e5f-8a9b-000000000001"];
-    assert_eq!(parts, &sorted(&["BlackPlastic", "ChairWood", "Cloth"]));
+    assert_eq!(
+        parts,
+        &sorted(&["solid_001", "solid_002", "solid_003"]),
+        "one shared `wire_` material: the groups are the parts"
+    );
     assert!(*views >= 1);
     assert_eq!(
         fields,
-        "dining chair\na Modern Dining Chair, Solid Wood, photorealistic\n"
+        "lounge chair\na Modern Lounge Chair, photorealistic\n"
     );
     let (parts, _, _) = &seen["0a1b2c3d-table-4e5f-8a9b-000000000002"];
     assert_eq!(parts, &sorted(&["TableFeet", "TableTop"]));
 }
 
+/// The chair's and the table's truth, as `pm_map_fine.json` lists it.
+fn v2_choices() -> (Value, Value) {
+    (
+        json!({"glides": ["plastic"], "frame": ["wood", "metal"], "seat_cushion": ["fabric", "leather"]}),
+        json!({"top": ["wood", "marble"], "leg": ["metal"]}),
+    )
+}
+
 #[test]
-fn threedcompat_fixture_names_parts_by_node() {
+fn threedcompat_v2_reads_gltf_shapes_from_the_folder_and_the_zip() {
     let project = Project::new();
     let root = project.path("3DCoMPaT");
-    let metadata = compat_fixture(&root);
-    let models = root.join("models");
+    let (zip, models, metadata) = compat_v2_fixture(&root);
+    let (chair_truth, table_truth) = v2_choices();
 
+    for shapes in [&models, &zip] {
+        let items = load(
+            json!({"kind": "3dcompat", "root": shapes, "metadata": metadata}),
+            &project.path("cache"),
+        );
+        let ids: Vec<&str> = items.items.iter().map(|i| i.id.as_str()).collect();
+        assert_eq!(ids, ["0c_01a", "25_003"], "{}", shapes.display());
+        let categories: Vec<&str> = items.items.iter().map(|i| field(i, "category")).collect();
+        assert_eq!(categories, ["chair", "table"]);
+        let chair = &items.items[0];
+        assert_eq!(field(chair, "release"), "3DCoMPaT++");
+        assert_eq!(chair.fields["part_category_choices"], chair_truth);
+        assert_eq!(
+            chair.fields["part_categories"],
+            json!({"glides": "plastic", "frame": "wood", "seat_cushion": "fabric"}),
+            "the first listed category of each part"
+        );
+        assert_eq!(items.items[1].fields["part_category_choices"], table_truth);
+        assert_eq!(field(&items.items[1], "prompt"), "a table, photorealistic");
+        assert_eq!(items.problems.len(), 1, "{:?}", items.problems);
+        assert!(
+            items.problems[0]
+                .message
+                .contains("no class for shape `stray`"),
+            "{:?}",
+            items.problems
+        );
+        let table = items.items[1].path_field("mesh").unwrap();
+        assert!(table.is_file() && table.with_extension("bin").is_file());
+        if shapes == &zip {
+            assert!(
+                table.starts_with(project.path("cache")),
+                "extracted into the cache"
+            );
+        }
+    }
+    // From the zip, only the selected shapes are extracted.
     let items = load(
-        json!({"kind": "3dcompat", "root": models, "metadata": metadata}),
-        &project.path("cache"),
+        json!({"kind": "3dcompat", "root": zip, "metadata": metadata, "ids": ["0c_01a"], "allow_outside_root": false}),
+        &project.path("cache2"),
     );
-    let ids: Vec<&str> = items.items.iter().map(|i| i.id.as_str()).collect();
-    assert_eq!(ids, ["0c_01a", "25_003", COMPAT_V1_ID]);
-    let categories: Vec<&str> = items.items.iter().map(|i| field(i, "category")).collect();
-    assert_eq!(categories, ["chair", "table", "lamp"]);
-    assert_eq!(field(&items.items[1], "prompt"), "a table, photorealistic");
-    assert_eq!(
-        items.items[2].fields["part_categories"],
-        json!({"base": "metal", "shade": "fabric", "bulb": "glass"}),
-        "the original release's part materials are the item's ground truth"
-    );
-    assert_eq!(items.problems.len(), 1);
-    assert!(
-        items.problems[0]
-            .message
-            .contains("no class for shape `stray`")
-    );
+    assert_eq!(items.items.len(), 1);
+    let extracted = items.items[0].root.join("models");
+    let mut names: Vec<String> = std::fs::read_dir(&extracted)
+        .unwrap()
+        .flatten()
+        .map(|e| e.file_name().to_string_lossy().into_owned())
+        .collect();
+    names.sort();
+    assert_eq!(names, ["0c_01a.gltf"]);
 
     let dataset = format!(
-        "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"\nprompt = \"a {{category}} made of several materials\"\ncategories = [\"chair\", \"lamp\"]",
-        models.display(),
+        "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"\nprompt = \"a {{category}} made of several materials\"",
+        zip.display(),
         metadata.display()
     );
     small_workflow(&project, &dataset, "parts = \"group\"");
@@ -681,11 +1018,111 @@ fn threedcompat_fixture_names_parts_by_node() {
     assert_eq!(parts, &sorted(&["frame", "glides", "seat_cushion"]));
     assert!(*views >= 1);
     assert_eq!(fields, "chair\na chair made of several materials\n");
-    assert_eq!(seen[COMPAT_V1_ID].0, sorted(&["base", "bulb", "shade"]));
+    assert_eq!(
+        seen["25_003"].0,
+        sorted(&["leg", "top"]),
+        "external buffer read"
+    );
+}
 
-    // By material, all parts share the placeholder: what `parts = "group"` is for.
-    small_workflow(&project, &dataset, "parts = \"material\"");
-    assert_eq!(run_small(&project, &["stray"])["0c_01a"].0, ["placeholder"]);
+#[test]
+fn threedcompat_v1_reads_glb_shapes_and_string_truth() {
+    let project = Project::new();
+    let root = project.path("3DCoMPaT-v1");
+    let (zip, folder, metadata) = compat_v1_fixture(&root);
+    for shapes in [&folder, &zip] {
+        let items = load(
+            json!({"kind": "3dcompat", "root": shapes, "metadata": metadata}),
+            &project.path("cache"),
+        );
+        assert!(items.problems.is_empty(), "{:?}", items.problems);
+        let ids: Vec<&str> = items.items.iter().map(|i| i.id.as_str()).collect();
+        assert_eq!(ids, [COMPAT_V1_ID]);
+        let lamp = &items.items[0];
+        assert_eq!(field(lamp, "category"), "lamp");
+        assert_eq!(field(lamp, "release"), "3DCoMPaT");
+        assert_eq!(
+            lamp.fields["part_categories"],
+            json!({"base": "metal", "shade": "fabric", "bulb": "glass"}),
+            "the original release's part materials are the item's ground truth"
+        );
+        assert_eq!(
+            lamp.fields["part_category_choices"],
+            json!({"base": ["metal"], "shade": ["fabric"], "bulb": ["glass"]})
+        );
+        assert!(lamp.path_field("mesh").unwrap().is_file());
+    }
+    small_workflow(
+        &project,
+        &format!(
+            "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"",
+            zip.display(),
+            metadata.display()
+        ),
+        "parts = \"group\"",
+    );
+    let seen = run_small(&project, &[]);
+    assert_eq!(seen[COMPAT_V1_ID].0, sorted(&["base", "bulb", "shade"]));
+    // By material all parts share the placeholder, so the node names are the parts.
+    small_workflow(
+        &project,
+        &format!(
+            "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"",
+            zip.display(),
+            metadata.display()
+        ),
+        "parts = \"material\"",
+    );
+    assert_eq!(
+        run_small(&project, &[])[COMPAT_V1_ID].0,
+        sorted(&["base", "bulb", "shade"])
+    );
+}
+
+#[test]
+fn threedcompat_releases_are_not_mixed() {
+    let project = Project::new();
+    let (_, models, v2_metadata) = compat_v2_fixture(&project.path("v2"));
+    let (_, _, v1_metadata) = compat_v1_fixture(&project.path("v1"));
+    // 3DCoMPaT++ truth with the original release's 43 classes: refused.
+    std::fs::copy(
+        v1_metadata.join("classes.json"),
+        v2_metadata.join("classes.json"),
+    )
+    .unwrap();
+    let err = texpro_flow::dataset::load(
+        &json!({"kind": "3dcompat", "root": models, "metadata": v2_metadata}),
+        &project.path("cache"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(
+        err.contains("classes.json")
+            && err.contains("3DCoMPaT++ lists 42 classes, this file 43")
+            && err.contains("mixed"),
+        "{err}"
+    );
+    // Both releases' truth files in one folder: refused.
+    std::fs::copy(
+        v1_metadata.join("labels.json"),
+        v2_metadata.join("labels.json"),
+    )
+    .unwrap();
+    let err = texpro_flow::dataset::load(
+        &json!({"kind": "3dcompat", "root": models, "metadata": v2_metadata}),
+        &project.path("cache"),
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(err.contains("mixes the two releases"), "{err}");
+    // 3DCoMPaT++ shapes with the original metadata: every shape is reported.
+    let items = load(
+        json!({"kind": "3dcompat", "root": models, "metadata": v1_metadata}),
+        &project.path("cache"),
+    );
+    assert!(items.items.is_empty());
+    assert_eq!(items.problems.len(), 3);
+    assert!(items.problems[0].message.contains("not in `labels.json`"));
 }
 
 #[test]
@@ -752,8 +1189,7 @@ fn shipped_workflows_validate_against_the_fixtures() {
     let project = Project::new();
     let future = project.path("future");
     future_fixture(&future);
-    let compat = project.path("compat");
-    let metadata = compat_fixture(&compat);
+    let (compat_zip, _, metadata) = compat_v2_fixture(&project.path("compat"));
     let objaverse = project.path("objaverse");
     let annotations = objaverse_fixture(&objaverse);
     let sh3f = sweethome3d_fixture(&project.path("furniture"));
@@ -763,10 +1199,10 @@ fn shipped_workflows_validate_against_the_fixtures() {
         (
             "3dcompat",
             vec![
-                ("THREEDCOMPAT_ROOT", compat.join("models")),
+                ("THREEDCOMPAT_ROOT", compat_zip),
                 ("THREEDCOMPAT_METADATA", metadata),
             ],
-            3,
+            2,
         ),
         (
             "objaverse",
