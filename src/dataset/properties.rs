@@ -1,5 +1,5 @@
 //! Java `.properties` files, read as Java reads them: the format of Sweet Home
-//! 3D's `PluginFurnitureCatalog.properties` (see [`super::sweethome3d`]).
+//! 3D's `PluginFurnitureCatalog.properties` (see the `sweethome3d` dataset).
 //!
 //! [`decode`] follows `PropertyResourceBundle` since Java 9 (JEP 226): UTF-8 when
 //! the bytes are valid UTF-8, ISO-8859-1 otherwise (the real Debian catalogues are

@@ -342,53 +342,37 @@ mod library_tests {
     use crate::dataset::Dataset;
     use std::io::Write;
 
-    /// A catalogue in the real files' encoding (ISO-8859-1) and key spellings:
-    /// the header of KatorLegaz's (its `©` is the byte 0xA9), BlendSwap-CC-0's
-    /// `table` (with its `modelRotation#65`, a real 3x3 matrix, borrowed), a
-    /// piece without `id#N` whose name has a `\u20ac` escape and a Latin-1 `ô`
-    /// (as Scopia's `Bill 10\u20ac` and `Frame Hôi An`), a piece without a
-    /// model, a bad `modelRotation`, and a piece after a gap in the numbering.
-    const CATALOGUE_LATIN1: &[u8] = b"# PluginFurnitureCatalog.properties\r
-#\r
-# 3D models created by various authors\r
-\r
-id=SweetHome3D#TestModels\r
-name=Test catalog\r
-license=Creative Commons Attribution 3.0 United States license  Copyright \xa9 2003-2008 Andrew Kator & Jennifer Legaz\r
-\r
-id#1=Blend Swap CC-0#table\r
-name#1=Table\r
-tags#1=Blend Swap\r
-category#1=Living room\r
-icon#1=/lib/table.png\r
-model#1=/lib/table/table.obj\r
-multiPartModel#1=true\r
-width#1=235\r
-depth#1=100\r
-height#1=73.9\r
-movable#1=true\r
-modelRotation#1=0.99986255 0.016579868 0 -0.016579522 0.9998417 0.0064576734 0 -0.006456786 0.99997914\r
-doorOrWindow#1=false\r
-creator#1=MZiemys\r
-\r
-name#2=Lamp H\xf4i An 10\\u20ac\r
+    /// The CLI tests' catalogue (real BlendSwap-CC-0 entries in ISO-8859-1,
+    /// CRLF) and, after it, a piece without `id#N` whose name has a `\u20ac`
+    /// escape and a Latin-1 `ô` (as Scopia's `Bill 10\u20ac` and `Frame Hôi
+    /// An`) and a continued `category`, a piece without a model, a bad
+    /// `modelRotation`, and a piece after a gap in the numbering.
+    fn catalogue() -> Vec<u8> {
+        let mut bytes =
+            include_bytes!("../../tests/fixtures/PluginFurnitureCatalog.properties").to_vec();
+        bytes.extend_from_slice(
+            b"\r
+name#3=Lamp H\xf4i An 10\\u20ac\r
 category  :  Lights\r
-category#2 = Lights \\\r
+category#3 = Lights \\\r
     and lamps\r
-model#2=/lib/lamp2/lamp2.obj\r
+model#3=/lamp2/lamp2.obj\r
 \r
-id#3=broken\r
-name#3=No model\r
+id#4=broken\r
+name#4=No model\r
 \r
-id#4=Blend Swap CC-0#rotated\r
-name#4=Bad rotation\r
-model#4=/lib/table/table.obj\r
-modelRotation#4=1 0 0 0 1 0\r
+id#5=Blend Swap CC-0#rotated\r
+name#5=Bad rotation\r
+model#5=/table/table.obj\r
+modelRotation#5=1 0 0 0 1 0\r
 \r
-id#6=Blend Swap CC-0#after-gap\r
-name#6=After the gap\r
-model#6=/lib/table/table.obj\r
-";
+id#7=Blend Swap CC-0#after-gap\r
+name#7=After the gap\r
+model#7=/table/table.obj\r
+",
+        );
+        bytes
+    }
 
     /// A `.sh3f` with that catalogue and the real Blend Swap table and lamp
     /// from `shared/data`, plus an entry that would escape the extraction folder.
@@ -403,10 +387,10 @@ model#6=/lib/table/table.obj\r
         let options = zip::write::SimpleFileOptions::default()
             .compression_method(zip::CompressionMethod::Stored);
         zip.start_file(CATALOGUE, options).unwrap();
-        zip.write_all(CATALOGUE_LATIN1).unwrap();
+        zip.write_all(&catalogue()).unwrap();
         for model in ["table", "lamp2"] {
             for entry in std::fs::read_dir(data.join(model)).unwrap().flatten() {
-                let name = format!("lib/{model}/{}", entry.file_name().to_string_lossy());
+                let name = format!("{model}/{}", entry.file_name().to_string_lossy());
                 zip.start_file(name, options).unwrap();
                 zip.write_all(&std::fs::read(entry.path()).unwrap())
                     .unwrap();
@@ -430,7 +414,14 @@ model#6=/lib/table/table.obj\r
             SweetHome3d::from_config(serde_json::json!({ "root": lib }), &cache, false).unwrap();
         let items = dataset.items().unwrap();
         let ids: Vec<&str> = items.items.iter().map(|i| i.id.as_str()).collect();
-        assert_eq!(ids, ["blend-swap-cc-0-table", "test-lib-lamp-h-i-an-10"]);
+        assert_eq!(
+            ids,
+            [
+                "blend-swap-cc-0-table",
+                "blend-swap-cc-0-lamp2",
+                "test-lib-lamp-h-i-an-10"
+            ]
+        );
         let table = &items.items[0];
         assert_eq!(table.str_field("object"), Some("table"));
         assert_eq!(table.str_field("category"), Some("Living room"));
@@ -445,7 +436,7 @@ model#6=/lib/table/table.obj\r
         assert!(mesh.with_file_name("table.mtl").is_file());
         assert!(!dir.path().join("evil.txt").exists() && !cache.join("datasets/evil.txt").exists());
 
-        let lamp = &items.items[1];
+        let lamp = &items.items[2];
         assert_eq!(lamp.str_field("name"), Some("Lamp Hôi An 10€"));
         assert_eq!(lamp.str_field("category"), Some("Lights and lamps"));
         assert!(!lamp.fields.contains_key("catalog_id"));
@@ -458,11 +449,11 @@ model#6=/lib/table/table.obj\r
             .collect();
         assert_eq!(problems.len(), 3, "{problems:?}");
         assert_eq!(problems[0].0, "broken");
-        assert!(problems[0].1.contains("has no `model#3`"), "{problems:?}");
+        assert!(problems[0].1.contains("has no `model#4`"), "{problems:?}");
         assert_eq!(problems[1].0, "Blend Swap CC-0#rotated");
-        assert!(problems[1].1.contains("`modelRotation#4` = `1 0 0 0 1 0`"));
+        assert!(problems[1].1.contains("`modelRotation#5` = `1 0 0 0 1 0`"));
         assert!(
-            problems[2].1.contains("no `name#5`") && problems[2].1.contains("name#6"),
+            problems[2].1.contains("no `name#6`") && problems[2].1.contains("name#7"),
             "{problems:?}"
         );
     }

@@ -670,9 +670,10 @@ fn objaverse_fixture(root: &Path) -> PathBuf {
 
 // ---------------------------------------------------------------- Sweet Home 3D
 
-/// A `.sh3f` with the table and the lamp: its catalogue copies the real
-/// `BlendSwap-CC-0.sh3f` entries (`id#134`, `id#121`, renumbered 1 and 2),
-/// in the real files' encoding, ISO-8859-1 (the `©` of the license line is the
+/// A `.sh3f` with the table and the lamp and the catalogue
+/// `tests/fixtures/PluginFurnitureCatalog.properties`: the real
+/// `BlendSwap-CC-0.sh3f` entries (`id#134`, `id#121`, renumbered 1 and 2), in
+/// the real files' encoding, ISO-8859-1 (the `©` of the license line is the
 /// byte 0xA9, as in `KatorLegaz.sh3f`), with CRLF line ends, a `\u20ac`
 /// escape and a real `modelRotation` (BlendSwap-CC-0's `#65`) on the table.
 fn sweethome3d_fixture(dir: &Path) -> PathBuf {
@@ -683,57 +684,12 @@ fn sweethome3d_fixture(dir: &Path) -> PathBuf {
         zip::write::SimpleFileOptions::default().compression_method(zip::CompressionMethod::Stored);
     zip.start_file("PluginFurnitureCatalog.properties", options)
         .unwrap();
-    let catalogue: &[u8] = b"# PluginFurnitureCatalog.properties\r
-#\r
-# 3D models created by various authors, available from http://www.blendswap.com under CC-0 license,\r
-# cleaned and converted to OBJ format by Emmanuel Puybaret\r
-\r
-id=SweetHome3D#BlendSwap-CC-0-Models\r
-name=Blend Swap CC-0\r
-description=Blend Swap models Public domain, 2 pieces for 10\\u20ac\r
-version=1.8\r
-license=Public domain  Copyright \xa9 Emmanuel Puybaret\r
-provider=www.sweethome3d.com\r
-\r
-id#1=Blend Swap CC-0#table\r
-name#1=Table\r
-tags#1=Blend Swap\r
-creationDate#1=2019-07-02\r
-category#1=Living room\r
-icon#1=/table.png\r
-model#1=/table/table.obj\r
-multiPartModel#1=true\r
-width#1=235\r
-depth#1=100\r
-height#1=73.9\r
-movable#1=true\r
-modelRotation#1=0.99986255 0.016579868 0 -0.016579522 0.9998417 0.0064576734 0 -0.006456786 0.99997914\r
-doorOrWindow#1=false\r
-creator#1=MZiemys\r
-\r
-id#2=Blend Swap CC-0#lamp2\r
-name#2=Lamp\r
-tags#2=Blend Swap\r
-creationDate#2=2019-07-02\r
-category#2=Lights\r
-icon#2=/lamp2.png\r
-model#2=/lamp2/lamp2.obj\r
-multiPartModel#2=true\r
-width#2=53.4\r
-depth#2=51.3\r
-height#2=63.4\r
-dropOnTopElevation#2=-1\r
-movable#2=true\r
-doorOrWindow#2=false\r
-lightSourceX#2=5 13.2 40 48.6 26.7\r
-lightSourceY#2=20.7 46.3 46.3 20.7 4.9\r
-lightSourceZ#2=21.4 21.4 21.4 21.4 21.4\r
-lightSourceColor#2=#443D2C #443D2C #443D2C #443D2C #443D2C\r
-lightSourceDiameter#2=5 5 5 5 5\r
-elevation#2=186.6\r
-creator#2=Megeon\r
-";
-    zip.write_all(catalogue).unwrap();
+    let catalogue = std::fs::read(
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("tests/fixtures/PluginFurnitureCatalog.properties"),
+    )
+    .unwrap();
+    zip.write_all(&catalogue).unwrap();
     for model in ["table", "lamp2"] {
         for entry in std::fs::read_dir(furniture().join(model))
             .unwrap()
@@ -1052,31 +1008,22 @@ fn threedcompat_v1_reads_glb_shapes_and_string_truth() {
         );
         assert!(lamp.path_field("mesh").unwrap().is_file());
     }
-    small_workflow(
-        &project,
-        &format!(
-            "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"",
-            zip.display(),
-            metadata.display()
-        ),
-        "parts = \"group\"",
+    let dataset = format!(
+        "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"",
+        zip.display(),
+        metadata.display()
     );
-    let seen = run_small(&project, &[]);
-    assert_eq!(seen[COMPAT_V1_ID].0, sorted(&["base", "bulb", "shade"]));
-    // By material all parts share the placeholder, so the node names are the parts.
-    small_workflow(
-        &project,
-        &format!(
-            "kind = \"3dcompat\"\nroot = \"{}\"\nmetadata = \"{}\"",
-            zip.display(),
-            metadata.display()
-        ),
-        "parts = \"material\"",
-    );
-    assert_eq!(
-        run_small(&project, &[])[COMPAT_V1_ID].0,
-        sorted(&["base", "bulb", "shade"])
-    );
+    // By group, and by material: all parts share the placeholder material,
+    // so the node names are the parts either way.
+    for parts in ["parts = \"group\"", "parts = \"material\""] {
+        small_workflow(&project, &dataset, parts);
+        let seen = run_small(&project, &[]);
+        assert_eq!(
+            seen[COMPAT_V1_ID].0,
+            sorted(&["base", "bulb", "shade"]),
+            "{parts}"
+        );
+    }
 }
 
 #[test]
@@ -1084,18 +1031,21 @@ fn threedcompat_releases_are_not_mixed() {
     let project = Project::new();
     let (_, models, v2_metadata) = compat_v2_fixture(&project.path("v2"));
     let (_, _, v1_metadata) = compat_v1_fixture(&project.path("v1"));
+    let refusal = || {
+        texpro_flow::dataset::load(
+            &json!({"kind": "3dcompat", "root": models, "metadata": v2_metadata}),
+            &project.path("cache"),
+        )
+        .unwrap_err()
+        .to_string()
+    };
     // 3DCoMPaT++ truth with the original release's 43 classes: refused.
     std::fs::copy(
         v1_metadata.join("classes.json"),
         v2_metadata.join("classes.json"),
     )
     .unwrap();
-    let err = texpro_flow::dataset::load(
-        &json!({"kind": "3dcompat", "root": models, "metadata": v2_metadata}),
-        &project.path("cache"),
-    )
-    .unwrap_err()
-    .to_string();
+    let err = refusal();
     assert!(
         err.contains("classes.json")
             && err.contains("3DCoMPaT++ lists 42 classes, this file 43")
@@ -1108,12 +1058,7 @@ fn threedcompat_releases_are_not_mixed() {
         v2_metadata.join("labels.json"),
     )
     .unwrap();
-    let err = texpro_flow::dataset::load(
-        &json!({"kind": "3dcompat", "root": models, "metadata": v2_metadata}),
-        &project.path("cache"),
-    )
-    .unwrap_err()
-    .to_string();
+    let err = refusal();
     assert!(err.contains("mixes the two releases"), "{err}");
     // 3DCoMPaT++ shapes with the original metadata: every shape is reported.
     let items = load(
