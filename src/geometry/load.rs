@@ -34,6 +34,9 @@ pub enum PartBy {
     Group,
     /// One part per distinct label in a per-face label file (see [`super::labels`]).
     Labels(PathBuf),
+    /// By material, and a mesh that is then one part is split automatically
+    /// (see [`super::segment`]).
+    Auto,
 }
 
 /// The axis that points up in the source file; it becomes +Y.
@@ -275,6 +278,31 @@ pub fn process(
         });
     }
 
+    // One part under `auto`: split it by geometry.
+    let single = kept
+        .iter()
+        .all(|&(t, _)| part_of_triangle[t] == part_of_triangle[kept[0].0]);
+    let (part_of_triangle, part_names, part_info) = if options.parts == PartBy::Auto && single {
+        let original = part_of_triangle[kept[0].0] as usize;
+        let welded: Vec<[u32; 3]> = kept.iter().map(|&(_, w)| w).collect();
+        let seg = super::segment::segment(&weld_positions, &welded);
+        let mut relabelled = part_of_triangle;
+        for (k, &(t, _)) in kept.iter().enumerate() {
+            relabelled[t] = seg.labels[k];
+        }
+        warnings.push(format!(
+            "`{}` loads as one part: split automatically into {} ({})",
+            path.display(),
+            seg.names.len(),
+            seg.names.join(", ")
+        ));
+        let info = part_info[original].clone();
+        let count = seg.names.len();
+        (relabelled, seg.names, vec![info; count])
+    } else {
+        (part_of_triangle, part_names, part_info)
+    };
+
     // Parts that lost every face are dropped; the rest are renumbered in order.
     let mut part_remap = vec![u32::MAX; part_names.len()];
     let mut parts: Vec<(String, MaterialInfo)> = Vec::new();
@@ -418,7 +446,7 @@ fn assign_parts(
         // One material shared by several named groups (3D-FUTURE's raw OBJs:
         // `g solid_001`, `g glass_001` under one `usemtl wire_...`): the groups
         // are the only parts the file has, so they are used.
-        PartBy::Material
+        PartBy::Material | PartBy::Auto
             if source.material_names.len() == 1
                 && source.group_names.len() > 1
                 && source
@@ -439,7 +467,7 @@ fn assign_parts(
                 vec![info; source.group_names.len()],
             ))
         }
-        PartBy::Material => Ok((
+        PartBy::Material | PartBy::Auto => Ok((
             source.materials.clone(),
             source.material_names.clone(),
             (0..source.material_names.len() as u32)
@@ -876,5 +904,66 @@ mod sweethome3d_tests {
                 }
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod segment_tests {
+    use super::*;
+    use crate::geometry::mesh::test_data::{SWEETHOME3D, sweethome3d_dir};
+    use crate::geometry::segment::part_iou;
+
+    /// The real Sweet Home 3D models with their parts merged on purpose (one
+    /// material, one group), split again by `parts = "auto"`: the recovered
+    /// parts' face-area IoU with the true (`usemtl`) parts. Figures in
+    /// `docs/segmentation.md`.
+    #[test]
+    fn auto_parts_recover_merged_sweet_home_3d_parts() {
+        let dir = sweethome3d_dir();
+        let mut means = (0.0f32, 0.0f32);
+        for (file, _) in SWEETHOME3D {
+            let path = dir.join(file);
+            let (truth, _) = load(&path, &LoadOptions::default()).unwrap();
+            let mut merged = super::super::obj::read_obj(&path).unwrap();
+            merged.materials.iter_mut().for_each(|m| *m = 0);
+            merged.material_names = vec!["merged".into()];
+            merged.groups.iter_mut().for_each(|g| *g = 0);
+            merged.group_names = vec!["merged".into()];
+            let auto = LoadOptions {
+                parts: PartBy::Auto,
+                ..Default::default()
+            };
+            let (found, report) = process(merged, &path, &auto).unwrap();
+            assert_eq!(found.triangle_count(), truth.triangle_count(), "{file}");
+            let areas: Vec<f32> = (0..truth.triangle_count())
+                .map(|t| {
+                    let [a, b, c] = truth.triangles[t].map(|i| truth.positions[i as usize]);
+                    0.5 * (b - a).cross(c - a).length()
+                })
+                .collect();
+            let iou = part_iou(&areas, &truth.triangle_parts, &found.triangle_parts);
+            let one = part_iou(&areas, &truth.triangle_parts, &vec![0; areas.len()]);
+            eprintln!(
+                "{file}: {} true parts, {} found ({}), IoU {iou:.3} (one part: {one:.3})",
+                truth.parts.len(),
+                found.parts.len(),
+                found
+                    .parts
+                    .iter()
+                    .map(|p| p.name.as_str())
+                    .collect::<Vec<_>>()
+                    .join(", ")
+            );
+            assert!(
+                report
+                    .warnings
+                    .iter()
+                    .any(|w| w.contains("split automatically"))
+            );
+            means.0 += iou / SWEETHOME3D.len() as f32;
+            means.1 += one / SWEETHOME3D.len() as f32;
+        }
+        eprintln!("mean IoU {:.3}, one part {:.3}", means.0, means.1);
+        assert!(means.0 > means.1, "auto parts beat one part: {means:?}");
     }
 }

@@ -22,6 +22,7 @@ pub mod meshfile;
 pub mod obj;
 pub mod primary;
 pub mod render;
+pub mod segment;
 pub mod source;
 pub mod summary;
 pub mod uv;

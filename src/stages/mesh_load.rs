@@ -39,6 +39,10 @@ pub enum PartsFrom {
     Group,
     /// One part per label of the per-face label file in the item's `labels_field`.
     Labels,
+    /// By material, and a mesh that is then one part is split automatically
+    /// (connected components, copies grouped, named by role where it can be
+    /// guessed); the summary's warnings say what was found. `material` turns it off.
+    Auto,
 }
 
 crate::stage_params! {
@@ -46,7 +50,7 @@ crate::stage_params! {
     pub struct MeshLoadParams {
         /// The item field holding the mesh path, relative to the dataset root.
         pub field: String = "mesh".to_string(),
-        /// Where parts come from: `material`, `group` or `labels`.
+        /// Where parts come from: `material`, `group`, `labels` or `auto`.
         pub parts: PartsFrom = PartsFrom::Material,
         /// With `parts = "labels"`: the item field holding the label file path
         /// (one label per face; see `geometry::labels`).
@@ -78,6 +82,7 @@ impl MeshLoadParams {
             PartsFrom::Material => PartBy::Material,
             PartsFrom::Group => PartBy::Group,
             PartsFrom::Labels => PartBy::Labels(item.path_field(&self.labels_field)?),
+            PartsFrom::Auto => PartBy::Auto,
         };
         let model_rotation = match item.fields.get(&self.rotation_field) {
             None | Some(serde_json::Value::Null) => None,
