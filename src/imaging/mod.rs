@@ -1,6 +1,7 @@
 //! Image buffers and filters for masks and reference images: binary masks,
 //! median filtering and morphology, connected components, crops, blending,
-//! concatenation and resampling, and the `masks.align` smoothing of Matcher masks.
+//! concatenation and resampling, the `masks.align` smoothing of Matcher masks,
+//! and the model-free graph-cut segmenter of the `graphcut` matcher ([`graphcut`]).
 //!
 //! One convention holds throughout: 8-bit images are the `image` crate's own
 //! types (`GrayImage`, `RgbImage`), so stages can load and save them directly,
@@ -12,6 +13,9 @@
 pub mod align;
 mod components;
 mod filters;
+pub mod gmm;
+pub mod graphcut;
+pub mod maxflow;
 mod ops;
 mod planar;
 

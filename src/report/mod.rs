@@ -312,7 +312,10 @@ fn stage_section(
             serde_json::Value::String(s) => s.clone(),
             other => other.to_string(),
         };
-        let class = if text.contains("synthetic") || text.contains("mock") {
+        let class = if ["synthetic", "mock", "model-free"]
+            .iter()
+            .any(|label| text.contains(label))
+        {
             "badge offline"
         } else {
             "badge"

@@ -18,6 +18,7 @@ use serde::de::DeserializeOwned;
 use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
 
+use crate::imaging::graphcut::GraphcutParams;
 use crate::util::sha256_hex;
 
 /// The default ComfyUI graph for the front view (API format), shipped in
@@ -78,7 +79,7 @@ impl ServiceRole {
     pub fn protocols(self) -> &'static [&'static str] {
         match self {
             Self::Diffusion => &["a1111", "comfyui", "synthetic"],
-            Self::Matcher => &["http", "command", "synthetic"],
+            Self::Matcher => &["http", "command", "graphcut", "synthetic"],
             Self::Agent => &["openai-chat", "mock"],
         }
     }
@@ -122,11 +123,14 @@ pub enum BackendConfig {
     Command(CommandMatcherConfig),
     /// The offline diffusion or matcher backend built from the ground truth.
     Synthetic(SyntheticConfig),
+    /// The built-in model-free matcher: the registered rendered mask refined
+    /// by a colour-model graph cut on the reference ([`crate::imaging::graphcut`]).
+    Graphcut(GraphcutParams),
 }
 
 /// Timeouts, retries and concurrency shared by the network protocols.
 ///
-/// Offline protocols (`mock`, `synthetic`, `command`) accept only
+/// Offline protocols (`mock`, `synthetic`, `command`, `graphcut`) accept only
 /// `max_concurrency`; `command` has its own `timeout_s`.
 #[derive(Debug, Clone, PartialEq, Serialize)]
 pub struct Transport {
@@ -661,7 +665,7 @@ impl Transport {
     fn resolve(raw: RawTransport, backend: &BackendConfig) -> Self {
         let default_concurrency = match backend {
             BackendConfig::OpenaiChat(_) => 4,
-            BackendConfig::Mock(_) | BackendConfig::Synthetic(_) => {
+            BackendConfig::Mock(_) | BackendConfig::Synthetic(_) | BackendConfig::Graphcut(_) => {
                 std::thread::available_parallelism().map_or(1, |n| n.get())
             }
             _ => 1,
@@ -718,17 +722,19 @@ impl BackendConfig {
             Self::Http(_) => "http",
             Self::Command(_) => "command",
             Self::Synthetic(_) => "synthetic",
+            Self::Graphcut(_) => "graphcut",
         }
     }
 
     /// The protocols, as written in workflows.
-    pub const PROTOCOLS: [&'static str; 7] = [
+    pub const PROTOCOLS: [&'static str; 8] = [
         "openai-chat",
         "mock",
         "a1111",
         "comfyui",
         "http",
         "command",
+        "graphcut",
         "synthetic",
     ];
 
@@ -744,6 +750,7 @@ impl BackendConfig {
             "http" => Self::Http(deserialize(fields)?),
             "command" => Self::Command(deserialize(fields)?),
             "synthetic" => Self::Synthetic(deserialize(fields)?),
+            "graphcut" => Self::Graphcut(deserialize(fields)?),
             other => {
                 return Err(format!(
                     "unknown protocol `{other}`, expected one of {}",
@@ -764,7 +771,7 @@ impl BackendConfig {
             Self::A1111(c) => Some(&c.url),
             Self::Comfyui(c) => Some(&c.url),
             Self::Http(c) => Some(&c.url),
-            Self::Mock(_) | Self::Command(_) | Self::Synthetic(_) => None,
+            Self::Mock(_) | Self::Command(_) | Self::Synthetic(_) | Self::Graphcut(_) => None,
         }
     }
 
@@ -775,7 +782,7 @@ impl BackendConfig {
             Self::A1111(c) => c.api_key_env.as_deref(),
             Self::Comfyui(c) => c.api_key_env.as_deref(),
             Self::Http(c) => c.api_key_env.as_deref(),
-            Self::Mock(_) | Self::Command(_) | Self::Synthetic(_) => None,
+            Self::Mock(_) | Self::Command(_) | Self::Synthetic(_) | Self::Graphcut(_) => None,
         };
         var.filter(|v| !v.is_empty())
     }
@@ -899,6 +906,10 @@ impl BackendConfig {
                     return Err(bad("warp_frequency", "must be positive".into()));
                 }
             }
+            Self::Graphcut(c) => {
+                c.check()
+                    .map_err(|(field, expected)| bad(field, expected.into()))?;
+            }
             Self::Http(_) | Self::Mock(_) => {}
         }
         Ok(())
@@ -965,6 +976,11 @@ impl BackendConfig {
                 }
                 id
             }
+            Self::Graphcut(c) => json!({
+                "protocol": protocol,
+                "params": c,
+                "version": crate::imaging::graphcut::VERSION,
+            }),
         }
     }
 }
@@ -1205,6 +1221,7 @@ mod tests {
             "a1111",
             "comfyui",
             "http",
+            "graphcut",
             "synthetic",
         ] {
             let config = ServiceConfig::with_protocol("svc", protocol, Path::new("."))

@@ -7,7 +7,10 @@
 //! service's `max_concurrency` bounds how many reach it at once. The
 //! `synthetic` matcher needs no server: it warps `M_R` by the misalignment
 //! recorded in the synthetic ground truth and corrupts it (speckle, holes,
-//! blobs) for `masks.align` to clean.
+//! blobs) for `masks.align` to clean. The built-in `graphcut` matcher needs
+//! no model either: it registers `M_R` onto the reference and refines it by
+//! a colour-model graph cut ([`crate::imaging::graphcut`]); its masks are
+//! labelled model-free.
 
 use rayon::prelude::*;
 use serde_json::json;
@@ -16,6 +19,7 @@ use super::references_generate::{
     SelectedViews, ViewImage, read_reference, read_truth, service_config, service_error,
     write_json, write_png,
 };
+use crate::imaging::graphcut::{ViewCut, part_mask};
 use crate::services::config::BackendConfig;
 use crate::services::synthetic::{self, MaskNoise};
 use crate::services::{MatchRequest, codec};
@@ -35,6 +39,11 @@ crate::stage_params! {
         pub all_views: bool = true,
     }
 }
+
+/// How the masks of the `graphcut` protocol are labelled in `masks.json`,
+/// the cache entry and the report.
+pub const GRAPHCUT_NOTE: &str =
+    "model-free graph cut of the registered rendered mask on the reference (offline, not Matcher)";
 
 /// The index file written next to the masks.
 pub const INDEX: &str = "masks.json";
@@ -68,7 +77,7 @@ impl StageKind for MasksSegment {
 
     const KIND: &'static str = "masks.segment";
     const VERSION: u32 = 2;
-    const DOC: &'static str = "Segments every part in the reference images with a matcher service, using the view's white render and the part's rendered mask as the in-context example. The `synthetic` matcher warps the rendered mask by the synthetic ground truth and adds noise.";
+    const DOC: &'static str = "Segments every part in the reference images with a matcher service, using the view's white render and the part's rendered mask as the in-context example. The `synthetic` matcher warps the rendered mask by the synthetic ground truth and adds noise; the model-free `graphcut` matcher registers the rendered mask onto the reference and refines it by a colour-model graph cut.";
     const SERVICE: Option<&'static str> = Some("matcher");
 
     fn inputs(_params: &SegmentParams) -> Option<Vec<Port>> {
@@ -111,6 +120,17 @@ impl StageKind for MasksSegment {
             }
         }
 
+        // Decode each view's images once; the jobs of a view share them.
+        let mut view_images = Vec::new();
+        for view in &views.views {
+            view_images.push((
+                view.index,
+                views.image(view.index, ViewImage::White)?.to_rgb8(),
+                read_reference(&references, view.index)?,
+                views.image(view.index, ViewImage::Mask)?.to_luma16(),
+            ));
+        }
+
         let backend: Segmenter = match &config.backend {
             BackendConfig::Synthetic(synthetic_config) => {
                 let truth = match ctx.input_opt("truth") {
@@ -150,6 +170,33 @@ impl StageKind for MasksSegment {
                     Ok(synthetic::corrupt(&warped, &noise, &mut rng))
                 })
             }
+            BackendConfig::Graphcut(params) => {
+                tracing::info!(item = %item.id, "masks from the built-in graph cut (model-free, not Matcher)");
+                let prepared: Vec<(usize, ViewCut)> = view_images
+                    .par_iter()
+                    .map(|(view, _, reference, ids)| {
+                        ViewCut::new(ids, reference, params)
+                            .map(|cut| (*view, cut))
+                            .map_err(|e| {
+                                StageError::input(format!(
+                                    "item `{}`: view {view}: the reference does not fit the render: {e}",
+                                    item.id
+                                ))
+                            })
+                    })
+                    .collect::<Result<_, _>>()?;
+                Box::new(move |job: &Job, _request: &MatchRequest| {
+                    let (_, cut) =
+                        prepared
+                            .iter()
+                            .find(|(v, _)| *v == job.view)
+                            .ok_or_else(|| {
+                                StageError::internal(format!("view {} was not loaded", job.view))
+                            })?;
+                    cut.segment(job.mask_id)
+                        .map_err(|e| StageError::internal(format!("graph cut: {e}")))
+                })
+            }
             _ => {
                 let matcher = crate::services::connect_matcher(&config).map_err(service_error)?;
                 Box::new(move |_job: &Job, request: &MatchRequest| {
@@ -158,16 +205,6 @@ impl StageKind for MasksSegment {
             }
         };
 
-        // Decode each view's images once; the jobs of a view share them.
-        let mut view_images = Vec::new();
-        for view in &views.views {
-            view_images.push((
-                view.index,
-                views.image(view.index, ViewImage::White)?.to_rgb8(),
-                read_reference(&references, view.index)?,
-                views.image(view.index, ViewImage::Mask)?.to_luma16(),
-            ));
-        }
         let cancel = ctx.cancel;
         let results: Vec<Result<Option<Segmented>, StageError>> = jobs
             .par_iter()
@@ -232,37 +269,28 @@ impl StageKind for MasksSegment {
             }
         }
         let synthetic = config.is_offline();
+        let model_free = matches!(config.backend, BackendConfig::Graphcut(_));
         let calls = index.len() as u64;
-        write_json(
-            &out_dir.join(INDEX),
-            &json!({
-                "backend": config.protocol(),
-                "synthetic": synthetic,
-                "masks": index,
-            }),
-        )?;
+        let mut written = json!({
+            "backend": config.protocol(),
+            "synthetic": synthetic,
+            "masks": index,
+        });
+        if model_free {
+            written["model_free"] = json!(true);
+            written["note"] = json!(GRAPHCUT_NOTE);
+        }
+        write_json(&out_dir.join(INDEX), &written)?;
         ctx.note("backend", config.protocol());
         if synthetic {
             ctx.note("synthetic", true);
+        } else if model_free {
+            ctx.note("model_free", GRAPHCUT_NOTE);
         } else {
             ctx.usage.calls += calls;
         }
         Ok(())
     }
-}
-
-/// The rendered mask `M_R` of the part with `mask_id` (255 inside).
-fn part_mask(
-    ids: &image::ImageBuffer<image::Luma<u16>, Vec<u16>>,
-    mask_id: u16,
-) -> image::GrayImage {
-    image::GrayImage::from_fn(ids.width(), ids.height(), |x, y| {
-        image::Luma([if ids.get_pixel(x, y).0[0] == mask_id {
-            255
-        } else {
-            0
-        }])
-    })
 }
 
 #[cfg(test)]
@@ -517,26 +545,35 @@ mod synthetic_end_to_end {
         inter as f64 / union.max(1) as f64
     }
 
-    #[test]
-    fn every_part_gets_a_reference_and_a_noisy_mask() {
-        let dir = tempfile::tempdir().unwrap();
+    /// A Sweet Home 3D model's selected views rendered into `dir` at 128 px:
+    /// the mesh, the view set, and the `selection`, `views` and `mesh` inputs.
+    fn rendered(
+        dir: &Path,
+        model: &str,
+    ) -> (
+        crate::geometry::Mesh,
+        crate::geometry::view_set::ViewSet,
+        std::path::PathBuf,
+        std::path::PathBuf,
+        std::path::PathBuf,
+    ) {
         let model = crate::geometry::mesh::test_data::sweethome3d_dir()
-            .join("chairWithCushion/chairWithCushion.obj");
+            .join(format!("{model}/{model}.obj"));
         let (mesh, _) = load(&model, &Default::default()).unwrap();
-        let mesh_path = dir.path().join("mesh.bin");
+        let mesh_path = dir.join("mesh.bin");
         crate::geometry::meshfile::write_mesh_file(&mesh, &mesh_path).unwrap();
         let mut options = ViewSelectOptions::default();
         options.grid.resolution = 128;
         options.threshold = 50;
         options.white.samples = 4;
         let set = select_and_render(&mesh, &Bvh::new(&mesh), &options).unwrap();
-        let selection = dir.path().join("selection.json");
+        let selection = dir.join("selection.json");
         std::fs::write(
             &selection,
             selection_json(&mesh, &set, &options).to_string(),
         )
         .unwrap();
-        let views = dir.path().join("views");
+        let views = dir.join("views");
         std::fs::create_dir_all(&views).unwrap();
         for r in &set.rendered {
             let v = r.view.index;
@@ -551,34 +588,67 @@ mod synthetic_end_to_end {
                 std::fs::write(dir.join(format!("{kind}.png")), png).unwrap();
             }
         }
+        (mesh, set, selection, views, mesh_path)
+    }
 
-        let synthetic = serde_json::json!({"protocol": "synthetic"});
-        let run_references = |staging: &Path| {
-            let owned = fixture::Owned {
-                item: fixture::item(),
-                handle: fixture::handle("diffusion", synthetic.clone()),
-                cancel: AtomicBool::new(false),
-                staging: staging.to_path_buf(),
-            };
-            let inputs = BTreeMap::from([
-                ("selection".to_string(), selection.clone()),
-                ("views".to_string(), views.clone()),
-                ("mesh".to_string(), mesh_path.clone()),
-            ]);
-            let mut ctx = owned.context(
-                inputs,
-                &[
-                    ("references", ArtifactType::Images),
-                    ("truth", ArtifactType::Json),
-                ],
-            );
-            ReferencesGenerate::run(&ReferencesParams::default(), &mut ctx).unwrap();
-            assert_eq!(ctx.notes.get("synthetic"), Some(&serde_json::json!(true)));
+    /// `references.generate` with the synthetic backend into `staging`.
+    fn references(staging: &Path, selection: &Path, views: &Path, mesh_path: &Path) {
+        let owned = fixture::Owned {
+            item: fixture::item(),
+            handle: fixture::handle("diffusion", serde_json::json!({"protocol": "synthetic"})),
+            cancel: AtomicBool::new(false),
+            staging: staging.to_path_buf(),
         };
+        let inputs = BTreeMap::from([
+            ("selection".to_string(), selection.to_path_buf()),
+            ("views".to_string(), views.to_path_buf()),
+            ("mesh".to_string(), mesh_path.to_path_buf()),
+        ]);
+        let mut ctx = owned.context(
+            inputs,
+            &[
+                ("references", ArtifactType::Images),
+                ("truth", ArtifactType::Json),
+            ],
+        );
+        ReferencesGenerate::run(&ReferencesParams::default(), &mut ctx).unwrap();
+        assert_eq!(ctx.notes.get("synthetic"), Some(&serde_json::json!(true)));
+    }
+
+    /// `masks.segment` with the matcher `table` into `staging`; returns the
+    /// stage's notes.
+    fn segment(
+        staging: &Path,
+        table: serde_json::Value,
+        selection: &Path,
+        views: &Path,
+        references: &Path,
+    ) -> BTreeMap<String, serde_json::Value> {
+        let owned = fixture::Owned {
+            item: fixture::item(),
+            handle: fixture::handle("matcher", table),
+            cancel: AtomicBool::new(false),
+            staging: staging.to_path_buf(),
+        };
+        let inputs = BTreeMap::from([
+            ("selection".to_string(), selection.to_path_buf()),
+            ("views".to_string(), views.to_path_buf()),
+            ("references".to_string(), references.join("references")),
+            ("truth".to_string(), references.join("truth")),
+        ]);
+        let mut ctx = owned.context(inputs, &[("masks", ArtifactType::Images)]);
+        MasksSegment::run(&SegmentParams::default(), &mut ctx).unwrap();
+        ctx.notes.clone().into_iter().collect()
+    }
+
+    #[test]
+    fn every_part_gets_a_reference_and_a_noisy_mask() {
+        let dir = tempfile::tempdir().unwrap();
+        let (mesh, set, selection, views, mesh_path) = rendered(dir.path(), "chairWithCushion");
         let first = dir.path().join("first");
-        run_references(&first);
+        references(&first, &selection, &views, &mesh_path);
         let again = dir.path().join("again");
-        run_references(&again);
+        references(&again, &selection, &views, &mesh_path);
         let truth_text = std::fs::read_to_string(first.join("truth")).unwrap();
         assert_eq!(
             truth_text,
@@ -601,22 +671,17 @@ mod synthetic_end_to_end {
             );
         }
 
-        let owned = fixture::Owned {
-            item: fixture::item(),
-            handle: fixture::handle("matcher", synthetic.clone()),
-            cancel: AtomicBool::new(false),
-            staging: dir.path().join("segment"),
-        };
-        let inputs = BTreeMap::from([
-            ("selection".to_string(), selection.clone()),
-            ("views".to_string(), views.clone()),
-            ("references".to_string(), first.join("references")),
-            ("truth".to_string(), first.join("truth")),
-        ]);
-        let mut ctx = owned.context(inputs, &[("masks", ArtifactType::Images)]);
-        MasksSegment::run(&SegmentParams::default(), &mut ctx).unwrap();
+        let staging = dir.path().join("segment");
+        let notes = segment(
+            &staging,
+            serde_json::json!({"protocol": "synthetic"}),
+            &selection,
+            &views,
+            &first,
+        );
+        assert_eq!(notes.get("synthetic"), Some(&serde_json::json!(true)));
         let index: serde_json::Value = serde_json::from_str(
-            &std::fs::read_to_string(dir.path().join("segment/masks").join(INDEX)).unwrap(),
+            &std::fs::read_to_string(staging.join("masks").join(INDEX)).unwrap(),
         )
         .unwrap();
         let masks = index["masks"].as_array().unwrap();
@@ -626,21 +691,10 @@ mod synthetic_end_to_end {
                 .find(|m| m["part"] == p && m["assigned"] == true)
                 .unwrap_or_else(|| panic!("part `{}` has no mask in its view", part.name));
             let view = assigned["view"].as_u64().unwrap() as usize;
-            let noisy = image::open(dir.path().join("segment/masks").join(mask_file(view, p)))
+            let noisy = image::open(staging.join("masks").join(mask_file(view, p)))
                 .unwrap()
                 .to_luma8();
-            // The clean answer: the rendered mask warped by the view's recorded misalignment.
-            let ids = image::open(views.join(format!("view_{view}/mask.png")))
-                .unwrap()
-                .to_luma16();
-            let rendered = part_mask(&ids, p as u16 + 1);
-            let warp = &truth
-                .views
-                .iter()
-                .find(|v| v.view == view)
-                .unwrap()
-                .misalignment;
-            let clean = warp.warp_mask(&rendered);
+            let (rendered, clean) = true_mask(&views, &truth, view, p);
             let score = iou(&noisy, &clean);
             // Parts of a few pixels drown in any noise; judge the others.
             if rendered.pixels().filter(|p| p.0[0] > 0).count() >= 200 {
@@ -651,5 +705,77 @@ mod synthetic_end_to_end {
                 );
             }
         }
+    }
+
+    /// The rendered mask of `part` in `view` and the true one: the rendered
+    /// mask warped by the view's recorded misalignment.
+    fn true_mask(
+        views: &Path,
+        truth: &synthetic::GroundTruth,
+        view: usize,
+        part: usize,
+    ) -> (image::GrayImage, image::GrayImage) {
+        let ids = image::open(views.join(format!("view_{view}/mask.png")))
+            .unwrap()
+            .to_luma16();
+        let rendered = part_mask(&ids, part as u16 + 1);
+        let warp = &truth
+            .views
+            .iter()
+            .find(|v| v.view == view)
+            .unwrap()
+            .misalignment;
+        let clean = warp.warp_mask(&rendered);
+        (rendered, clean)
+    }
+
+    #[test]
+    fn the_graph_cut_beats_the_registered_rendered_mask() {
+        let dir = tempfile::tempdir().unwrap();
+        let (_, _, selection, views, mesh_path) = rendered(dir.path(), "chairWithCushion");
+        let refs = dir.path().join("references");
+        references(&refs, &selection, &views, &mesh_path);
+        let truth: synthetic::GroundTruth =
+            serde_json::from_str(&std::fs::read_to_string(refs.join("truth")).unwrap()).unwrap();
+        // Mean IoU with the true masks over every (part, view) segmented.
+        let mean_iou = |table: serde_json::Value, name: &str| {
+            let staging = dir.path().join(name);
+            let notes = segment(&staging, table, &selection, &views, &refs);
+            assert_eq!(notes.get("backend"), Some(&serde_json::json!("graphcut")));
+            assert_eq!(
+                notes.get("model_free"),
+                Some(&serde_json::json!(GRAPHCUT_NOTE))
+            );
+            assert_eq!(notes.get("synthetic"), None);
+            let index: serde_json::Value = serde_json::from_str(
+                &std::fs::read_to_string(staging.join("masks").join(INDEX)).unwrap(),
+            )
+            .unwrap();
+            assert_eq!(index["model_free"], true);
+            assert_eq!(index["synthetic"], false);
+            let masks = index["masks"].as_array().unwrap();
+            let mut scores = Vec::new();
+            for m in masks {
+                let (view, part) = (m["view"].as_u64().unwrap(), m["part"].as_u64().unwrap());
+                let (_, clean) = true_mask(&views, &truth, view as usize, part as usize);
+                let answer = image::open(staging.join("masks").join(m["file"].as_str().unwrap()))
+                    .unwrap()
+                    .to_luma8();
+                if clean.pixels().any(|p| p.0[0] > 0) {
+                    scores.push(iou(&answer, &clean));
+                }
+            }
+            assert!(scores.len() > 4, "{} masks", scores.len());
+            scores.iter().sum::<f64>() / scores.len() as f64
+        };
+        let registered = mean_iou(
+            serde_json::json!({"protocol": "graphcut", "iterations": 0}),
+            "registered",
+        );
+        let cut = mean_iou(serde_json::json!({"protocol": "graphcut"}), "cut");
+        assert!(
+            cut > registered + 0.01,
+            "graph cut {cut:.4} against the registered mask {registered:.4}"
+        );
     }
 }

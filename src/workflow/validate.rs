@@ -70,7 +70,7 @@ struct Parsed {
 /// The protocols each service role accepts.
 pub(crate) const PROTOCOLS: &[(&str, &[&str])] = &[
     ("diffusion", &["a1111", "comfyui", "synthetic"]),
-    ("matcher", &["http", "command", "synthetic"]),
+    ("matcher", &["http", "command", "graphcut", "synthetic"]),
     ("agent", &["openai-chat", "mock"]),
 ];
 
