@@ -473,6 +473,37 @@ mod tests {
     }
 
     #[test]
+    fn the_service_table_is_checked_and_keyed() {
+        use crate::services::{ServiceConfig, ServiceRole, connect_matcher};
+        let parse = |text: &str| {
+            ServiceConfig::from_table(
+                "matcher",
+                &toml::from_str(text).unwrap(),
+                std::path::Path::new("."),
+            )
+        };
+        let wide = parse("protocol = \"graphcut\"\nband = 0.02").unwrap();
+        assert!(wide.check_role(ServiceRole::Matcher).is_ok());
+        assert!(wide.check_role(ServiceRole::Diffusion).is_err());
+        assert!(!wide.is_offline(), "a real segmentation, not a synthetic stand-in");
+        let plain = parse("protocol = \"graphcut\"").unwrap();
+        assert_ne!(wide.identity(), plain.identity());
+        assert_eq!(plain.identity()["version"], VERSION);
+        assert_eq!(plain.identity()["params"]["iterations"], 3);
+        let err = parse("protocol = \"graphcut\"\nband = 0.5").unwrap_err();
+        assert_eq!(
+            err.to_string(),
+            "service `matcher`: field `band` must lie in [0, 0.25]"
+        );
+        let err = parse("protocol = \"graphcut\"\nbandwidth = 0.5").unwrap_err();
+        assert!(err.to_string().contains("unknown field `bandwidth`"), "{err}");
+        let err = parse("protocol = \"graphcut\"\nmax_retries = 2").unwrap_err();
+        assert!(err.to_string().contains("does not apply"), "{err}");
+        // The stage builds it from the view's part ids, not `connect_matcher`.
+        assert_eq!(connect_matcher(&plain).err().unwrap().class(), "bad-request");
+    }
+
+    #[test]
     fn params_are_checked() {
         assert!(GraphcutParams::default().check().is_ok());
         let bad = GraphcutParams {
