@@ -485,7 +485,10 @@ mod tests {
         let wide = parse("protocol = \"graphcut\"\nband = 0.02").unwrap();
         assert!(wide.check_role(ServiceRole::Matcher).is_ok());
         assert!(wide.check_role(ServiceRole::Diffusion).is_err());
-        assert!(!wide.is_offline(), "a real segmentation, not a synthetic stand-in");
+        assert!(
+            !wide.is_offline(),
+            "a real segmentation, not a synthetic stand-in"
+        );
         let plain = parse("protocol = \"graphcut\"").unwrap();
         assert_ne!(wide.identity(), plain.identity());
         assert_eq!(plain.identity()["version"], VERSION);
@@ -496,11 +499,17 @@ mod tests {
             "service `matcher`: field `band` must lie in [0, 0.25]"
         );
         let err = parse("protocol = \"graphcut\"\nbandwidth = 0.5").unwrap_err();
-        assert!(err.to_string().contains("unknown field `bandwidth`"), "{err}");
+        assert!(
+            err.to_string().contains("unknown field `bandwidth`"),
+            "{err}"
+        );
         let err = parse("protocol = \"graphcut\"\nmax_retries = 2").unwrap_err();
         assert!(err.to_string().contains("does not apply"), "{err}");
         // The stage builds it from the view's part ids, not `connect_matcher`.
-        assert_eq!(connect_matcher(&plain).err().unwrap().class(), "bad-request");
+        assert_eq!(
+            connect_matcher(&plain).err().unwrap().class(),
+            "bad-request"
+        );
     }
 
     #[test]
