@@ -241,11 +241,20 @@ impl Environment {
 
     /// The solid-angle density with which [`Environment::sample`] returns `d`.
     pub fn pdf(&self, d: Vec3) -> f32 {
+        self.lookup(d).1
+    }
+
+    /// [`Environment::radiance`] and [`Environment::pdf`] of `d` from one
+    /// texel lookup (the renderer needs both for every BRDF draw).
+    pub fn lookup(&self, d: Vec3) -> (Vec3, f32) {
         let (i, j, sin) = self.texel_of(d);
-        if sin < 1e-6 || self.is_dark() {
-            return 0.0;
-        }
-        self.prob[j * self.width + i] * (self.width * self.height) as f32 / (2.0 * PI * PI * sin)
+        let k = j * self.width + i;
+        let pdf = if sin < 1e-6 || self.is_dark() {
+            0.0
+        } else {
+            self.prob[k] * (self.width * self.height) as f32 / (2.0 * PI * PI * sin)
+        };
+        (self.texels[k], pdf)
     }
 
     /// Draws a direction from three uniform numbers in `[0, 1)`; `None` when

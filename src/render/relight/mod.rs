@@ -286,17 +286,33 @@ fn mis(a: f32, b: f32) -> f32 {
     if a2 + b2 > 0.0 { a2 / (a2 + b2) } else { 0.0 }
 }
 
-/// Radiance and visibility bookkeeping of one pixel.
+/// Visibility bookkeeping of one pixel, shared by the lightings of a pass.
 #[derive(Debug, Clone, Default)]
 struct PixelSum {
     part_id: u16,
-    object: Vec3,
     objects: u32,
     background: u32,
-    /// Floor rays, and the light they receive with and without the object.
+    /// Rays that met the floor.
     floors: u32,
+}
+
+/// Radiance bookkeeping of one pixel under one lighting.
+#[derive(Debug, Clone, Copy, Default)]
+struct LightSum {
+    object: Vec3,
+    /// Light the floor rays receive with and without the object in the way.
     floor_lit: f32,
     floor_open: f32,
+}
+
+/// Lightings rendered in one pass. They share one environment (or none), so
+/// they consume the same random numbers: the primary rays, the texture
+/// lookups, the environment and BRDF draws and the shadow rays of those
+/// draws are computed once and serve them all; only the point lights and
+/// the environment's scale are per lighting.
+struct Pass<'l> {
+    environment: Option<&'l Environment>,
+    lightings: Vec<&'l Lighting>,
 }
 
 impl Scene<'_> {
@@ -314,16 +330,19 @@ impl Scene<'_> {
         })
     }
 
-    /// Radiance leaving the object towards the camera at a ray hit.
+    /// Radiance leaving the object towards the camera at a ray hit, under
+    /// each lighting of `pass` (into `out`, one per lighting).
+    #[allow(clippy::too_many_arguments)]
     fn shade(
         &self,
         ray: &Ray,
         hit: &crate::geometry::Hit,
-        lighting: &Lighting,
+        pass: &Pass<'_>,
         footprint: f32,
         mipmaps: bool,
         rng: &mut Rng,
-    ) -> Vec3 {
+        out: &mut [Vec3],
+    ) {
         let mesh = self.mesh;
         let tri = hit.triangle as usize;
         let corners = mesh.triangles[tri].map(|i| i as usize);
@@ -372,93 +391,114 @@ impl Scene<'_> {
         };
         let v = -ray.direction;
         let origin = p + ng * Self::offset(p, hit.t);
-        let mut out = Vec3::ZERO;
-        for light in &lighting.points {
-            let to = light.position - p;
-            let d2 = to.length_squared();
-            let l = to / d2.sqrt();
-            if ng.dot(l) <= 0.0 {
-                continue;
-            }
-            let f = brdf::eval(n, v, l, &surface);
-            if f != Vec3::ZERO && self.visible(origin, l, d2.sqrt()) {
-                out += f * light.intensity / d2;
-            }
-        }
-        if let Some(env) = lighting.environment.as_deref() {
-            let scale = lighting.environment_scale;
-            if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
-                && ng.dot(s.direction) > 0.0
-            {
-                let f = brdf::eval(n, v, s.direction, &surface);
-                if f != Vec3::ZERO && self.visible(origin, s.direction, f32::INFINITY) {
-                    let w = mis(s.pdf, brdf::pdf(n, v, s.direction, &surface));
-                    out += f * s.radiance * (scale * w / s.pdf);
+        for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+            let mut sum = Vec3::ZERO;
+            for light in &lighting.points {
+                let to = light.position - p;
+                let d2 = to.length_squared();
+                let l = to / d2.sqrt();
+                if ng.dot(l) <= 0.0 {
+                    continue;
                 }
-            }
-            let u = [rng.next_f32(), rng.next_f32(), rng.next_f32()];
-            if let Some(l) = brdf::sample(n, v, &surface, u)
-                && ng.dot(l) > 0.0
-            {
-                let pdf = brdf::pdf(n, v, l, &surface);
                 let f = brdf::eval(n, v, l, &surface);
-                if pdf > 0.0 && f != Vec3::ZERO && self.visible(origin, l, f32::INFINITY) {
-                    let w = mis(pdf, env.pdf(l));
-                    out += f * env.radiance(l) * (scale * w / pdf);
+                if f != Vec3::ZERO && self.visible(origin, l, d2.sqrt()) {
+                    sum += f * light.intensity / d2;
+                }
+            }
+            *o = sum;
+        }
+        let Some(env) = pass.environment else {
+            return;
+        };
+        if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
+            && ng.dot(s.direction) > 0.0
+        {
+            let f = brdf::eval(n, v, s.direction, &surface);
+            if f != Vec3::ZERO && self.visible(origin, s.direction, f32::INFINITY) {
+                let w = mis(s.pdf, brdf::pdf(n, v, s.direction, &surface));
+                for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+                    *o += f * s.radiance * (lighting.environment_scale * w / s.pdf);
                 }
             }
         }
-        out
+        let u = [rng.next_f32(), rng.next_f32(), rng.next_f32()];
+        if let Some(l) = brdf::sample(n, v, &surface, u)
+            && ng.dot(l) > 0.0
+        {
+            let pdf = brdf::pdf(n, v, l, &surface);
+            let f = brdf::eval(n, v, l, &surface);
+            if pdf > 0.0 && f != Vec3::ZERO && self.visible(origin, l, f32::INFINITY) {
+                let (radiance, env_pdf) = env.lookup(l);
+                let w = mis(pdf, env_pdf);
+                for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+                    *o += f * radiance * (lighting.environment_scale * w / pdf);
+                }
+            }
+        }
     }
 
     /// The light reaching a floor point with and without the object in the
-    /// way (luminance of irradiance), for the shadow catcher; the environment
-    /// gets [`FLOOR_ENV_SAMPLES`] draws of each kind.
-    fn floor_light(&self, p: Vec3, lighting: &Lighting, rng: &mut Rng) -> (f32, f32) {
+    /// way (luminance of irradiance), for the shadow catcher, under each
+    /// lighting of `pass` (into `out`, `(lit, open)` per lighting); the
+    /// environment gets [`FLOOR_ENV_SAMPLES`] draws of each kind.
+    fn floor_light(&self, p: Vec3, pass: &Pass<'_>, rng: &mut Rng, out: &mut [(f32, f32)]) {
         let n = Vec3::Y;
         let origin = p + n * Self::offset(p, 0.0);
-        let (mut lit, mut open) = (0.0, 0.0);
-        for light in &lighting.points {
-            let to = light.position - p;
-            let d2 = to.length_squared();
-            let l = to / d2.sqrt();
-            if l.y <= 0.0 {
-                continue;
-            }
-            let e = environment::luminance(light.intensity) * l.y / d2;
-            open += e;
-            if self.visible(origin, l, d2.sqrt()) {
-                lit += e;
-            }
-        }
-        if let Some(env) = lighting.environment.as_deref() {
-            let scale = lighting.environment_scale / FLOOR_ENV_SAMPLES as f32;
-            let cosine_pdf = |l: Vec3| l.y.max(0.0) / PI;
-            for _ in 0..FLOOR_ENV_SAMPLES {
-                if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
-                    && s.direction.y > 0.0
-                {
-                    let w = mis(s.pdf, cosine_pdf(s.direction));
-                    let e = environment::luminance(s.radiance) * s.direction.y * scale * w / s.pdf;
-                    open += e;
-                    if self.visible(origin, s.direction, f32::INFINITY) {
-                        lit += e;
-                    }
+        for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+            let (mut lit, mut open) = (0.0, 0.0);
+            for light in &lighting.points {
+                let to = light.position - p;
+                let d2 = to.length_squared();
+                let l = to / d2.sqrt();
+                if l.y <= 0.0 {
+                    continue;
                 }
-                let (r, phi) = (rng.next_f32().sqrt(), 2.0 * PI * rng.next_f32());
-                let l = Vec3::new(r * phi.cos(), (1.0 - r * r).max(0.0).sqrt(), r * phi.sin());
-                let pdf = cosine_pdf(l);
-                if pdf > 0.0 {
-                    let w = mis(pdf, env.pdf(l));
-                    let e = environment::luminance(env.radiance(l)) * l.y * scale * w / pdf;
-                    open += e;
-                    if self.visible(origin, l, f32::INFINITY) {
-                        lit += e;
+                let e = environment::luminance(light.intensity) * l.y / d2;
+                open += e;
+                if self.visible(origin, l, d2.sqrt()) {
+                    lit += e;
+                }
+            }
+            *o = (lit, open);
+        }
+        let Some(env) = pass.environment else {
+            return;
+        };
+        let cosine_pdf = |l: Vec3| l.y.max(0.0) / PI;
+        for _ in 0..FLOOR_ENV_SAMPLES {
+            if let Some(s) = env.sample([rng.next_f32(), rng.next_f32(), rng.next_f32()])
+                && s.direction.y > 0.0
+            {
+                let w = mis(s.pdf, cosine_pdf(s.direction));
+                let visible = self.visible(origin, s.direction, f32::INFINITY);
+                let base = environment::luminance(s.radiance) * s.direction.y;
+                for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+                    let scale = lighting.environment_scale / FLOOR_ENV_SAMPLES as f32;
+                    let e = base * scale * w / s.pdf;
+                    o.1 += e;
+                    if visible {
+                        o.0 += e;
                     }
                 }
             }
+            let (r, phi) = (rng.next_f32().sqrt(), 2.0 * PI * rng.next_f32());
+            let l = Vec3::new(r * phi.cos(), (1.0 - r * r).max(0.0).sqrt(), r * phi.sin());
+            let pdf = cosine_pdf(l);
+            if pdf > 0.0 {
+                let (radiance, env_pdf) = env.lookup(l);
+                let w = mis(pdf, env_pdf);
+                let visible = self.visible(origin, l, f32::INFINITY);
+                let base = environment::luminance(radiance) * l.y;
+                for (o, lighting) in out.iter_mut().zip(&pass.lightings) {
+                    let scale = lighting.environment_scale / FLOOR_ENV_SAMPLES as f32;
+                    let e = base * scale * w / pdf;
+                    o.1 += e;
+                    if visible {
+                        o.0 += e;
+                    }
+                }
+            }
         }
-        (lit, open)
     }
 
     /// Where a ray meets the floor, if it does before `t_max`.
@@ -472,12 +512,20 @@ impl Scene<'_> {
     }
 }
 
-/// The fraction of light the object leaves to each pixel's floor, averaged
-/// over the floor rays of the pixels within `radius` (a box filter that
-/// trades a little softness of the shadow for much less noise).
-fn floor_shadows(sums: &[PixelSum], w: usize, h: usize, radius: u32) -> Vec<f32> {
+/// The fraction of light the object leaves to each pixel's floor under
+/// lighting `k` of `stride`, averaged over the floor rays of the pixels
+/// within `radius` (a box filter that trades a little softness of the shadow
+/// for much less noise).
+fn floor_shadows(
+    sums: &[PixelSum],
+    lights: &[LightSum],
+    (k, stride): (usize, usize),
+    (w, h): (usize, usize),
+    radius: u32,
+) -> Vec<f32> {
     let r = radius as isize;
-    let ratio = |s: &PixelSum| {
+    let ratio = |t: usize| {
+        let s = &lights[t * stride + k];
         if s.floor_open > 0.0 {
             (s.floor_lit / s.floor_open).clamp(0.0, 1.0)
         } else {
@@ -494,9 +542,10 @@ fn floor_shadows(sums: &[PixelSum], w: usize, h: usize, radius: u32) -> Vec<f32>
             let (mut acc, mut weight) = (0.0f32, 0.0f32);
             for ny in (y - r).max(0)..=(y + r).min(h as isize - 1) {
                 for nx in (x - r).max(0)..=(x + r).min(w as isize - 1) {
-                    let s = &sums[ny as usize * w + nx as usize];
+                    let n = ny as usize * w + nx as usize;
+                    let s = &sums[n];
                     if s.floors > 0 {
-                        acc += s.floors as f32 * ratio(s);
+                        acc += s.floors as f32 * ratio(n);
                         weight += s.floors as f32;
                     }
                 }
@@ -513,7 +562,65 @@ pub fn render(
     lighting: &Lighting,
     options: &RenderOptions,
 ) -> RelitImage {
+    render_pass(
+        scene,
+        camera,
+        &Pass {
+            environment: lighting.environment.as_deref(),
+            lightings: vec![lighting],
+        },
+        options,
+    )
+    .pop()
+    .expect("one image per lighting")
+}
+
+/// Renders `scene` from `camera` under each of `lightings`: bit for bit the
+/// images [`render`] makes under each, for much less work when lightings
+/// share their environment (the same `Arc`, or none), as the point-light
+/// setups of [`setups::standard_setups`] share the first one. Those are
+/// rendered in one pass that traces the primary rays, samples the textures
+/// and draws the environment (with its shadow rays) once for all of them;
+/// only each lighting's point lights add rays.
+pub fn render_all(
+    scene: &Scene<'_>,
+    camera: &Camera,
+    lightings: &[Lighting],
+    options: &RenderOptions,
+) -> Vec<RelitImage> {
+    let same = |a: &Lighting, b: &Lighting| match (&a.environment, &b.environment) {
+        (None, None) => true,
+        (Some(x), Some(y)) => Arc::ptr_eq(x, y),
+        _ => false,
+    };
+    let mut images: Vec<Option<RelitImage>> = vec![None; lightings.len()];
+    for first in 0..lightings.len() {
+        if images[first].is_some() {
+            continue;
+        }
+        let members: Vec<usize> = (first..lightings.len())
+            .filter(|&k| images[k].is_none() && same(&lightings[first], &lightings[k]))
+            .collect();
+        let pass = Pass {
+            environment: lightings[first].environment.as_deref(),
+            lightings: members.iter().map(|&k| &lightings[k]).collect(),
+        };
+        for (k, image) in members.into_iter().zip(render_pass(scene, camera, &pass, options)) {
+            images[k] = Some(image);
+        }
+    }
+    images.into_iter().flatten().collect()
+}
+
+/// Renders one [`Pass`]: an image per lighting.
+fn render_pass(
+    scene: &Scene<'_>,
+    camera: &Camera,
+    pass: &Pass<'_>,
+    options: &RenderOptions,
+) -> Vec<RelitImage> {
     let (w, h) = (camera.width as usize, camera.height as usize);
+    let count = pass.lightings.len();
     let frame = camera.ray_frame();
     let samples = options.samples.max(1);
     let columns = (samples as f32).sqrt().floor().max(1.0) as u32;
@@ -524,10 +631,14 @@ pub fn render(
     let background =
         options.background.clamp(Vec3::ZERO, Vec3::ONE).powf(GAMMA) / options.exposure.max(1e-6);
     let mut sums = vec![PixelSum::default(); w * h];
+    let mut lights = vec![LightSum::default(); w * h * count];
     sums.par_chunks_mut(w.max(1))
+        .zip(lights.par_chunks_mut((w * count).max(1)))
         .enumerate()
-        .for_each(|(y, row)| {
-            for (x, sum) in row.iter_mut().enumerate() {
+        .for_each(|(y, (row, row_lights))| {
+            let mut shaded = vec![Vec3::ZERO; count];
+            let mut floor = vec![(0.0, 0.0); count];
+            for (x, (sum, light)) in row.iter_mut().zip(row_lights.chunks_mut(count)).enumerate() {
                 let mut rng = Rng::new(
                     options.seed
                         ^ ((y as u64) << 32 | x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
@@ -551,13 +662,25 @@ pub fn render(
                     let hit = scene.bvh.closest_hit(&ray);
                     let t_hit = hit.map_or(f32::INFINITY, |h| h.t);
                     if let Some(t) = scene.floor_hit(&ray, t_hit) {
-                        let (lit, open) = scene.floor_light(ray.at(t), lighting, &mut rng);
+                        scene.floor_light(ray.at(t), pass, &mut rng, &mut floor);
+                        for (l, &(lit, open)) in light.iter_mut().zip(&floor) {
+                            l.floor_lit += lit;
+                            l.floor_open += open;
+                        }
                         sum.floors += 1;
-                        sum.floor_lit += lit;
-                        sum.floor_open += open;
                     } else if let Some(hit) = hit {
-                        sum.object +=
-                            scene.shade(&ray, &hit, lighting, footprint, options.mipmaps, &mut rng);
+                        scene.shade(
+                            &ray,
+                            &hit,
+                            pass,
+                            footprint,
+                            options.mipmaps,
+                            &mut rng,
+                            &mut shaded,
+                        );
+                        for (l, s) in light.iter_mut().zip(&shaded) {
+                            l.object += *s;
+                        }
                         sum.objects += 1;
                     } else {
                         sum.background += 1;
@@ -565,22 +688,32 @@ pub fn render(
                 }
             }
         });
-    let shadows = floor_shadows(&sums, w, h, options.shadow_radius);
-    let mut radiance = Vec::with_capacity(w * h);
-    let mut coverage = Vec::with_capacity(w * h);
-    for (sum, shadow) in sums.iter().zip(&shadows) {
-        let plain = sum.background as f32 + sum.floors as f32 * shadow;
-        radiance.push((sum.object + background * plain) / samples as f32);
-        coverage.push(sum.objects as f32 / samples as f32);
-    }
-    let part_ids = sums.iter().map(|s| s.part_id).collect();
-    RelitImage {
-        width: camera.width,
-        height: camera.height,
-        radiance,
-        coverage,
-        part_ids,
-    }
+    let part_ids: Vec<u16> = sums.iter().map(|s| s.part_id).collect();
+    let coverage: Vec<f32> = sums
+        .iter()
+        .map(|s| s.objects as f32 / samples as f32)
+        .collect();
+    (0..count)
+        .map(|k| {
+            let shadows = floor_shadows(&sums, &lights, (k, count), (w, h), options.shadow_radius);
+            let radiance = sums
+                .iter()
+                .zip(&shadows)
+                .enumerate()
+                .map(|(t, (sum, shadow))| {
+                    let plain = sum.background as f32 + sum.floors as f32 * shadow;
+                    (lights[t * count + k].object + background * plain) / samples as f32
+                })
+                .collect();
+            RelitImage {
+                width: camera.width,
+                height: camera.height,
+                radiance,
+                coverage: coverage.clone(),
+                part_ids: part_ids.clone(),
+            }
+        })
+        .collect()
 }
 
 #[cfg(test)]

@@ -10,7 +10,7 @@ use std::time::Instant;
 use serde_json::json;
 
 use super::setups::Setup;
-use super::{RenderOptions, Scene, render};
+use super::{RelitImage, RenderOptions, Scene, render_all};
 use crate::geometry::camera::Camera;
 use crate::material::image::Image;
 use crate::material::png::{PngError, write_contact_sheet};
@@ -39,7 +39,8 @@ pub struct PreviewImage {
     pub setup: String,
     pub view: usize,
     pub file: String,
-    /// Wall seconds of the render.
+    /// Wall seconds of the render (a view's setups are rendered together,
+    /// [`render_all`]: each gets an equal share of that time).
     pub seconds: f64,
     /// Fraction of the image covered by the object.
     pub coverage: f32,
@@ -56,11 +57,19 @@ pub fn write_preview(
     let mut written = Vec::new();
     let mut thumbs = Vec::new();
     let mut index = Vec::new();
+    let lightings: Vec<_> = setups.iter().map(|s| s.lighting.clone()).collect();
+    // Per view, every setup's image (and the share of the view's render time).
+    let mut renders: Vec<std::vec::IntoIter<RelitImage>> = Vec::new();
+    let mut shares = Vec::new();
+    for camera in cameras {
+        let start = Instant::now();
+        renders.push(render_all(scene, camera, &lightings, options).into_iter());
+        shares.push(start.elapsed().as_secs_f64() / setups.len().max(1) as f64);
+    }
     for setup in setups {
         for (v, camera) in cameras.iter().enumerate() {
-            let start = Instant::now();
-            let image = render(scene, camera, &setup.lighting, options);
-            let seconds = start.elapsed().as_secs_f64();
+            let image = renders[v].next().expect("one image per setup");
+            let seconds = shares[v];
             let rgb = image.to_rgb8(options.exposure);
             let file = format!("{}_view{v}.png", setup.name);
             let path = dir.join(&file);
