@@ -166,7 +166,8 @@ pub enum Command {
         #[command(subcommand)]
         command: MaterialsCommand,
     },
-    /// Benchmarks (not tests): `bench materials`, `bench raycast`, `bench optimize`.
+    /// Benchmarks (not tests): `bench materials`, `bench raycast`, `bench optimize`,
+    /// `bench demo`, `bench previews`.
     Bench {
         #[command(subcommand)]
         command: BenchCommand,
@@ -331,6 +332,37 @@ pub enum BenchCommand {
         no_full_fit: bool,
         #[arg(long, value_name = "DIR")]
         export: Option<PathBuf>,
+    },
+    /// A workflow (the demo by default) run by this binary and by
+    /// `--baseline` in turn, each in a fresh cache, `--runs` rounds: per
+    /// stage and item the median seconds of both and their ratio, the whole
+    /// runs' wall times, and the PSNR of each relight preview against the
+    /// baseline's.
+    Demo {
+        /// The binary to compare with (e.g. a build of the previous `main`).
+        #[arg(long, value_name = "PATH")]
+        baseline: PathBuf,
+        #[arg(long, value_name = "WORKFLOW", default_value = "workflows/demo.toml")]
+        workflow: PathBuf,
+        #[arg(long, default_value_t = 3)]
+        runs: usize,
+        /// `--jobs` of every run (default: all cores).
+        #[arg(short, long)]
+        jobs: Option<usize>,
+        /// An override passed to both binaries (`stage.X.params.k=v`).
+        #[arg(long, value_name = "KEY=VALUE")]
+        set: Vec<String>,
+        /// Keep the runs' caches and outputs in this folder.
+        #[arg(long, value_name = "DIR")]
+        keep: Option<PathBuf>,
+    },
+    /// The PSNR of every `<item>/relight/*.png` of one out folder against
+    /// the same file in another.
+    Previews {
+        #[arg(long, value_name = "OUT_DIR")]
+        baseline: PathBuf,
+        #[arg(long, value_name = "OUT_DIR")]
+        candidate: PathBuf,
     },
 }
 
@@ -1095,6 +1127,65 @@ fn cmd_bench(dirs: &[PathBuf], command: BenchCommand) -> i32 {
                 }
             }
         }
+        BenchCommand::Demo {
+            baseline,
+            workflow,
+            runs,
+            jobs,
+            set,
+            keep,
+        } => {
+            let candidate = match std::env::current_exe() {
+                Ok(path) => path,
+                Err(err) => {
+                    eprintln!("error: cannot find this binary: {err}");
+                    return 1;
+                }
+            };
+            if runs == 0 || jobs == Some(0) {
+                eprintln!("error: `--runs` and `--jobs` must be at least 1");
+                return EXIT_INVALID;
+            }
+            let options = crate::demo_bench::DemoBenchOptions {
+                baseline,
+                candidate,
+                workflow,
+                runs,
+                jobs,
+                set,
+                keep,
+            };
+            match crate::demo_bench::bench_demo(&options, |line| eprintln!("{line}")) {
+                Ok(report) => {
+                    crate::util::write_stdout(&report);
+                    0
+                }
+                Err(err) => {
+                    eprintln!("error: {err}");
+                    1
+                }
+            }
+        }
+        BenchCommand::Previews {
+            baseline,
+            candidate,
+        } => match crate::demo_bench::compare_previews(&baseline, &candidate) {
+            Ok(rows) if rows.is_empty() => {
+                eprintln!(
+                    "error: no `<item>/relight/*.png` under `{}`",
+                    candidate.display()
+                );
+                EXIT_INVALID
+            }
+            Ok(rows) => {
+                crate::util::write_stdout(&crate::demo_bench::format_psnr(&rows));
+                0
+            }
+            Err(err) => {
+                eprintln!("error: {err}");
+                1
+            }
+        },
         BenchCommand::Materials { material } => {
             let library = match library(dirs) {
                 Ok(library) => library,

@@ -32,6 +32,7 @@ pub mod agent;
 pub mod cache;
 pub mod cli;
 pub mod dataset;
+pub mod demo_bench;
 pub mod eval;
 pub mod exec;
 pub mod export;

@@ -285,7 +285,7 @@ fn unit_grads(size: usize) -> super::graph::MapGrads {
 }
 
 /// Sorts `v` and returns its median.
-fn median(v: &mut [f64]) -> f64 {
+pub(crate) fn median(v: &mut [f64]) -> f64 {
     v.sort_by(f64::total_cmp);
     let m = v.len() / 2;
     if v.len() % 2 == 1 {
@@ -298,17 +298,26 @@ fn median(v: &mut [f64]) -> f64 {
 /// User plus system CPU seconds of this process so far (Linux, from
 /// `/proc/self/stat` at the usual 100 ticks per second), or `None`.
 fn cpu_seconds() -> Option<f64> {
+    proc_stat_seconds(false)
+}
+
+/// User plus system CPU seconds from `/proc/self/stat` (100 ticks per
+/// second): this process's own, or (`children`) those of the children it
+/// has waited for.
+pub(crate) fn proc_stat_seconds(children: bool) -> Option<f64> {
     let stat = std::fs::read_to_string("/proc/self/stat").ok()?;
     // Fields after the command name (which is in parentheses and may hold
-    // spaces): state is field 3, utime and stime are fields 14 and 15.
+    // spaces): state is field 3, utime and stime are fields 14 and 15,
+    // cutime and cstime 16 and 17.
     let rest = &stat[stat.rfind(')')? + 2..];
     let f: Vec<&str> = rest.split_whitespace().collect();
-    let ticks: f64 = f.get(11)?.parse::<f64>().ok()? + f.get(12)?.parse::<f64>().ok()?;
+    let k = if children { 13 } else { 11 };
+    let ticks: f64 = f.get(k)?.parse::<f64>().ok()? + f.get(k + 1)?.parse::<f64>().ok()?;
     Some(ticks / 100.0)
 }
 
 /// The 1, 5 and 15 minute load averages (Linux), or `unknown`.
-fn load_average() -> String {
+pub(crate) fn load_average() -> String {
     std::fs::read_to_string("/proc/loadavg")
         .ok()
         .map(|s| s.split_whitespace().take(3).collect::<Vec<_>>().join(" "))

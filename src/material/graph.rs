@@ -34,6 +34,7 @@
 
 use super::image::Image;
 use super::ops::{self, G, InKind, Kind, OpSpec, OutKind, P, ParamKind, ParamValue};
+use rayon::prelude::*;
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -624,11 +625,16 @@ impl Graph {
                 .unwrap_or_else(|| Image::zeros(size, 1))
         };
         let mut normal = get(1);
-        for px in normal.data.chunks_mut(3) {
-            let w = [2.0 * px[0] - 1.0, 2.0 * px[1] - 1.0, 2.0 * px[2] - 1.0];
-            let l = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(1e-6);
-            px.iter_mut().zip(w).for_each(|(p, v)| *p = v / l);
-        }
+        // In parallel, in chunks of whole triples (as the serial loop took
+        // them, whatever the channel count): at 2048^2 a noticeable serial
+        // step otherwise.
+        normal.data.par_chunks_mut(3 * size).for_each(|r| {
+            for px in r.chunks_mut(3) {
+                let w = [2.0 * px[0] - 1.0, 2.0 * px[1] - 1.0, 2.0 * px[2] - 1.0];
+                let l = (w[0] * w[0] + w[1] * w[1] + w[2] * w[2]).sqrt().max(1e-6);
+                px.iter_mut().zip(w).for_each(|(p, v)| *p = v / l);
+            }
+        });
         Maps {
             size,
             basecolor: get(0),

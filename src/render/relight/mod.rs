@@ -91,6 +91,10 @@ pub struct Scene<'a> {
     uv_density: Vec<f32>,
     /// Height of the shadow-catching floor, if any.
     floor: Option<f32>,
+    /// The mesh's bounding box, grown a little: a ray that misses it misses
+    /// every triangle, so it skips the BVH (most floor shadow rays and
+    /// background rays do).
+    bounds: Option<(Vec3, Vec3)>,
 }
 
 impl<'a> Scene<'a> {
@@ -136,6 +140,11 @@ impl<'a> Scene<'a> {
             tangents: vertex_tangents(mesh),
             uv_density,
             floor: None,
+            bounds: mesh.bounds().map(|b| {
+                let margin = 1e-3
+                    * (1.0 + b.extent().max_element() + b.min.abs().max(b.max.abs()).max_element());
+                (b.min - Vec3::splat(margin), b.max + Vec3::splat(margin))
+            }),
         })
     }
 
@@ -321,7 +330,32 @@ impl Scene<'_> {
         1e-4 * (1.0 + p.abs().max_element()) + 1e-5 * t
     }
 
+    /// Whether the ray from `origin` along `dir` may meet the bounding box
+    /// within `[0, t_max]` (a slab test; undecided cases count as a hit).
+    fn may_hit(&self, origin: Vec3, dir: Vec3, t_max: f32) -> bool {
+        let Some((lo, hi)) = self.bounds else {
+            return false;
+        };
+        let inv = dir.recip();
+        let (t0, t1) = ((lo - origin) * inv, (hi - origin) * inv);
+        let near = t0.min(t1).max_element().max(0.0);
+        let far = t0.max(t1).min_element().min(t_max);
+        near.partial_cmp(&far) != Some(std::cmp::Ordering::Greater)
+    }
+
+    /// [`Bvh::closest_hit`], skipping rays that miss the bounding box.
+    fn closest_hit(&self, ray: &Ray) -> Option<crate::geometry::Hit> {
+        if self.may_hit(ray.origin, ray.direction, ray.t_max) {
+            self.bvh.closest_hit(ray)
+        } else {
+            None
+        }
+    }
+
     fn visible(&self, origin: Vec3, dir: Vec3, t_max: f32) -> bool {
+        if !self.may_hit(origin, dir, t_max) {
+            return true;
+        }
         !self.bvh.occluded(&Ray {
             origin,
             direction: dir,
@@ -605,7 +639,10 @@ pub fn render_all(
             environment: lightings[first].environment.as_deref(),
             lightings: members.iter().map(|&k| &lightings[k]).collect(),
         };
-        for (k, image) in members.into_iter().zip(render_pass(scene, camera, &pass, options)) {
+        for (k, image) in members
+            .into_iter()
+            .zip(render_pass(scene, camera, &pass, options))
+        {
             images[k] = Some(image);
         }
     }
@@ -644,7 +681,7 @@ fn render_pass(
                         ^ ((y as u64) << 32 | x as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15),
                 );
                 let centre = frame.ray(x as f32 + 0.5, y as f32 + 0.5);
-                sum.part_id = scene.bvh.closest_hit(&centre).map_or(0, |hit| {
+                sum.part_id = scene.closest_hit(&centre).map_or(0, |hit| {
                     (scene.mesh.triangle_parts[hit.triangle as usize] + 1).min(u32::from(u16::MAX))
                         as u16
                 });
@@ -659,7 +696,7 @@ fn render_pass(
                         Vec2::splat(0.5)
                     };
                     let ray = frame.ray(x as f32 + offset.x, y as f32 + offset.y);
-                    let hit = scene.bvh.closest_hit(&ray);
+                    let hit = scene.closest_hit(&ray);
                     let t_hit = hit.map_or(f32::INFINITY, |h| h.t);
                     if let Some(t) = scene.floor_hit(&ray, t_hit) {
                         scene.floor_light(ray.at(t), pass, &mut rng, &mut floor);

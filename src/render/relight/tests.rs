@@ -220,7 +220,13 @@ fn the_floor_catches_the_shadow_the_light_geometry_predicts() {
             if crossing.abs() < 0.02 || (p.x.abs() <= 0.6 && p.z.abs() <= 0.6) {
                 continue;
             }
-            let (lit, open) = scene.floor_light(p, &lighting, &mut rng);
+            let pass = Pass {
+                environment: None,
+                lightings: vec![&lighting],
+            };
+            let mut out = [(0.0, 0.0)];
+            scene.floor_light(p, &pass, &mut rng, &mut out);
+            let (lit, open) = out[0];
             assert!(open > 0.0);
             if crossing > 0.0 {
                 assert_eq!(lit, 0.0, "{p} should be in shadow");
@@ -321,4 +327,53 @@ fn psnr_of_a_constant_offset_is_analytic() {
     assert!((psnr - 20.0).abs() < 1e-3, "{psnr}");
     assert_eq!(masked_psnr(&a, &a, 1.0, &[true, true]), Some(f64::INFINITY));
     assert_eq!(masked_psnr(&a, &b, 1.0, &[false, false]), None);
+}
+
+#[test]
+fn render_all_gives_each_lighting_the_image_render_gives_it_bit_for_bit() {
+    // The chair-like case of the preview: an environment alone, then point
+    // lights over the same environment at a lower scale, then another
+    // environment and a lighting with none (three passes).
+    let mesh = crate::geometry::mesh::test_meshes::random_soup(3, 200, 2);
+    let bvh = Bvh::new(&mesh);
+    let materials = (0..mesh.parts.len())
+        .map(|k| PartMaterial::from_maps(&random_maps(16, 7 + k as u64), 1.5))
+        .collect();
+    let scene = Scene::new(&mesh, &bvh, materials).unwrap().with_floor(true);
+    let sky = Arc::new(setups::builtin_environment("sky").unwrap());
+    let night = Arc::new(setups::builtin_environment("night").unwrap());
+    let point = |x: f32| PointLight {
+        position: Vec3::new(x, 3.0, 2.0),
+        intensity: Vec3::splat(20.0),
+    };
+    let lit = |env: Option<&Arc<Environment>>, scale: f32, points: Vec<PointLight>| Lighting {
+        environment: env.cloned(),
+        environment_scale: scale,
+        points,
+    };
+    let lightings = vec![
+        lit(Some(&sky), 1.0, vec![]),
+        lit(Some(&night), 1.0, vec![]),
+        lit(Some(&sky), 0.3, vec![point(3.0)]),
+        lit(None, 0.0, vec![point(-3.0), point(1.0)]),
+        lit(Some(&sky), 0.3, vec![point(-2.0)]),
+    ];
+    let camera = setups::orbit_camera(&mesh, 30.0, 20.0, 40);
+    let options = RenderOptions {
+        samples: 4,
+        seed: 11,
+        ..Default::default()
+    };
+    let all = render_all(&scene, &camera, &lightings, &options);
+    assert_eq!(all.len(), lightings.len());
+    for (k, (image, lighting)) in all.iter().zip(&lightings).enumerate() {
+        let alone = render(&scene, &camera, lighting, &options);
+        assert_eq!(image.radiance, alone.radiance, "lighting {k}");
+        assert_eq!(image.coverage, alone.coverage, "lighting {k}");
+        assert_eq!(image.part_ids, alone.part_ids, "lighting {k}");
+    }
+    // The images differ from one another (each lighting was used).
+    assert_ne!(all[0].radiance, all[2].radiance);
+    assert_ne!(all[2].radiance, all[4].radiance);
+    assert!(all[0].coverage.iter().any(|&c| c > 0.0));
 }
