@@ -19,6 +19,10 @@
 //!
 //! Radiance is linear; [`RelitImage::to_rgb8`] applies exposure, clamps and
 //! encodes with the exemplar's display gamma. Rows run in parallel (rayon).
+//! [`render_all`] renders several lightings of one view at once, sharing
+//! all the work their environment draws have in common (bit-identical to
+//! [`render`] per lighting); rays that miss the mesh's bounding box skip
+//! the BVH. Where the time goes: `docs/relight-speed.md`.
 //! [`setups`] holds the built-in environments, the north-east and south-east
 //! point lights and the default views of the `preview.relight` stage.
 
