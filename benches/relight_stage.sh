@@ -26,13 +26,14 @@ one() { # binary label
     runs=$((runs + 1))
     local bg
     bg=$(awk -v k="$runs" 'BEGIN { printf "%.4f", 0.8 - 1e-4 * k }')
-    local t0 t1 c0 c1
+    # CPU of waited-for children, of this (sub)shell: the binary is its child.
+    local me=$BASHPID t0 t1 c0 c1
     t0=$(date +%s.%N)
-    c0=$(awk '{ print $16 + $17 }' /proc/$$/stat)
+    c0=$(awk '{ print $16 + $17 }' "/proc/$me/stat")
     "$1" run "$root/workflows/demo.toml" -q --items "$items" "${sets[@]}" \
         --set "stage.relight.params.background=$bg" >/dev/null &
     wait $!
-    c1=$(awk '{ print $16 + $17 }' /proc/$$/stat)
+    c1=$(awk '{ print $16 + $17 }' "/proc/$me/stat")
     t1=$(date +%s.%N)
     awk -v l="$2" -v w="$(echo "$t1 - $t0" | bc)" -v c="$(echo "($c1 - $c0) / 100" | bc -l)" \
         'BEGIN { printf "%s %.2f %.2f\n", l, c, w }'
