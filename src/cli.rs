@@ -1235,7 +1235,7 @@ fn cmd_eval(dirs: &[PathBuf], command: EvalCommand) -> i32 {
             let base = crate::optim::fit::FitOptions {
                 light_warmup_iters,
                 coarse_sigma,
-                ..Default::default()
+                ..crate::optim::fit::FitOptions::known_room()
             };
             let fit = match override_fit_options(base, &fit) {
                 Ok(fit) => fit,

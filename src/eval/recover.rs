@@ -90,7 +90,7 @@ impl Default for RecoverOptions {
             resolution: 256,
             held_out_views: 3,
             max_views: 0,
-            fit: FitOptions::default(),
+            fit: FitOptions::known_room(),
             render: RenderOptions::default(),
             room: RoomOptions::default(),
             seed: 0,
@@ -878,19 +878,30 @@ mod tests {
         // the fit changed is stage 0's lights.
         let mesh = three_part_cube();
         let library = Library::embedded().unwrap();
-        let options = |warmup| {
+        // The white balance is off: it would move the lights before stage 0.
+        let options = |warmup, white_balance: bool| {
             cube_options(
                 "walnut",
                 FitOptions {
                     material_iters: 1,
                     joint_iters: 0,
                     light_warmup_iters: warmup,
+                    white_balance,
                     ..FitOptions::default()
                 },
             )
         };
-        let held = recover(&mesh, &library, &Builtin::new(), &options(0), |_, _| {}).unwrap();
-        let warmed = recover(&mesh, &library, &Builtin::new(), &options(30), |_, _| {}).unwrap();
+        let run = |warmup, balance| {
+            recover(
+                &mesh,
+                &library,
+                &Builtin::new(),
+                &options(warmup, balance),
+                |_, _| {},
+            )
+            .unwrap()
+        };
+        let (held, warmed) = (run(0, false), run(30, false));
         let fitted: Vec<_> = warmed.parts.iter().filter(|p| p.view.is_some()).collect();
         assert!(!fitted.is_empty());
         for (h, w) in held
@@ -921,6 +932,10 @@ mod tests {
                     stage1_lights,
                     // Thirty iterations in all: steps large enough to get there.
                     light_lr: 0.1,
+                    // The priors alone decide the split here: no white
+                    // balance first, and every parameter free.
+                    white_balance: false,
+                    held_step: 1.0,
                     ..FitOptions::default()
                 },
             )

@@ -152,6 +152,19 @@ impl Default for FitOptions {
 }
 
 impl FitOptions {
+    /// The fit for references rendered in the fit's own room (`eval
+    /// recover`): there gloss, relief and metals show as the fit renders
+    /// them, so every parameter moves alike and no white balance comes
+    /// first; the default is for references lit by lights the room does not
+    /// know (a diffusion model's, a photograph's, the synthetic backend's).
+    pub fn known_room() -> Self {
+        FitOptions {
+            held_step: 1.0,
+            white_balance: false,
+            ..Self::default()
+        }
+    }
+
     /// The placement search's `(steps, step, map_size)` (see
     /// [`search_placements`]; no steps: no search).
     fn placement_grid(&self) -> (usize, f32, usize) {

@@ -188,10 +188,46 @@ fn shade(normal: &image::RgbImage) -> image::RgbImage {
     })
 }
 
-/// The Matcher the run segments with, a stand-in speaking the `http`
-/// protocol of `docs/services.md`. This is the one place that picks it: to run
-/// against `services/matcher/`'s server (with its stand-in model) instead,
-/// start that server here and return its URL.
+/// The Matcher the run segments with: `services/matcher/`'s server with its
+/// stand-in model where Python with Pillow is there (always in CI, where
+/// `TEXPRO_REQUIRE_MATCHER_SERVER` makes its absence a failure), else
+/// [`matcher_stand_in`].
+enum Matcher {
+    Server(crate::matcher_server::StandInMatcher),
+    Loopback(StandIn),
+}
+
+impl Matcher {
+    fn start() -> Matcher {
+        match crate::matcher_server::StandInMatcher::start("real_protocols") {
+            Some(server) => Matcher::Server(server),
+            None => Matcher::Loopback(matcher_stand_in()),
+        }
+    }
+
+    fn url(&self) -> String {
+        match self {
+            Matcher::Server(server) => server.url().to_string(),
+            Matcher::Loopback(stand_in) => stand_in.url.clone(),
+        }
+    }
+
+    /// How many `/match` calls it answered.
+    fn calls(&self) -> usize {
+        match self {
+            Matcher::Server(server) => server.health()["served"].as_u64().unwrap_or(0) as usize,
+            Matcher::Loopback(stand_in) => stand_in
+                .server
+                .seen()
+                .into_iter()
+                .filter(|s| s.path == "/match")
+                .count(),
+        }
+    }
+}
+
+/// A stand-in Matcher in Rust speaking the `http` protocol of
+/// `docs/services.md`, for machines without the Python server's packages.
 pub fn matcher_stand_in() -> StandIn {
     let server = FakeA1111::start(|seen| match seen.path.as_str() {
         "/health" => json_answer(&json!({"status": "ok", "model": "stand-in"})),
@@ -317,7 +353,7 @@ const ITEM_STAGES: &[&str] = &[
 fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol() {
     let project = Project::new();
     let library = crate::datasets::sweethome3d_fixture(&project.path("furniture"));
-    let (diffusion, matcher, chat) = (diffusion_stand_in(), matcher_stand_in(), chat_stand_in());
+    let (diffusion, matcher, chat) = (diffusion_stand_in(), Matcher::start(), chat_stand_in());
     let workflow = Path::new(env!("CARGO_MANIFEST_DIR")).join("workflows/sweethome3d.toml");
     let mut args = crate::kill::demo_args(&workflow, &project);
     args.push("--json".into());
@@ -328,7 +364,7 @@ fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol(
             library.parent().unwrap().display().to_string(),
         ),
         ("A1111_URL", diffusion.url.clone()),
-        ("MATCHER_URL", matcher.url.clone()),
+        ("MATCHER_URL", matcher.url()),
         ("AGENT_URL", format!("{}/v1", chat.url)),
         ("AGENT_MODEL", "gpt-4o".to_string()),
         ("OPENAI_API_KEY", "sk-stand-in-not-a-key".to_string()),
@@ -439,12 +475,7 @@ fn the_shipped_workflow_runs_end_to_end_with_every_service_on_its_real_protocol(
         .filter(|s| s.path == "/sdapi/v1/txt2img")
         .count();
     assert!(txt2img >= 1, "no txt2img call");
-    let matches = matcher
-        .server
-        .seen()
-        .into_iter()
-        .filter(|s| s.path == "/match")
-        .count();
+    let matches = matcher.calls();
     assert!(
         matches >= 2,
         "the table's two parts were not both segmented: {matches} calls"
