@@ -587,7 +587,7 @@ fn fit_dyn(
     }
     // With the visibility rule on, metal parts are left as matched (see
     // [`super::visibility::is_metal`]).
-    let lights_blind: Vec<bool> = if options.held_step < 1.0 {
+    let metal_parts: Vec<bool> = if options.held_step < 1.0 {
         parts
             .iter()
             .map(|p| super::visibility::is_metal(&p.graph))
@@ -610,7 +610,7 @@ fn fit_dyn(
                 &textures,
                 &scales,
                 initial_radiance,
-                &lights_blind,
+                &metal_parts,
             )
         })
         .flatten()
@@ -657,10 +657,10 @@ fn fit_dyn(
     // its scale and placement nor the lights chase its reflections; it
     // keeps its matched material.
     let unblind: Vec<FitPart>;
-    let parts = if lights_blind.iter().any(|b| *b) {
+    let parts = if metal_parts.iter().any(|b| *b) {
         unblind = parts
             .iter()
-            .zip(&lights_blind)
+            .zip(&metal_parts)
             .map(|(p, &blind)| FitPart {
                 view: if blind { None } else { p.view },
                 ..p.clone()
