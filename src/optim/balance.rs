@@ -14,7 +14,7 @@
 //! highlight or a misaligned edge must not set the balance of the others.
 
 use super::fit::{FitPart, FitView};
-use crate::render::shade::{PartMaterial, shade};
+use crate::render::shade::{PartMaterial, linear, shade};
 use crate::render::texture::Texture;
 
 /// Display values at or above this are taken as clipped.
@@ -22,9 +22,6 @@ const CLIPPED: f32 = 0.98;
 
 /// Linear radiances below this are too dark to give a ratio.
 const DARK: f32 = 1e-3;
-
-/// The display curve's exponent (see [`crate::render::shade::display`]).
-const GAMMA: f32 = 2.2;
 
 /// The per-channel gain (reference over render) of the lights, from the parts
 /// rendered with `textures` at `scales` under `radiance` in their own views,
@@ -69,7 +66,7 @@ pub fn white_balance(
             let reference = &fv.target.reference.data[3 * index..3 * index + 3];
             for c in 0..3 {
                 if reference[c] < CLIPPED && rendered[c] > DARK && reference[c] > 0.0 {
-                    ratios[p][c].push(reference[c].powf(GAMMA) / rendered[c]);
+                    ratios[p][c].push(linear(reference[c]) / rendered[c]);
                 }
             }
         }

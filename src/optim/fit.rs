@@ -94,7 +94,10 @@ pub struct FitOptions {
     /// effect one view cannot show (gloss, metalness, relief, a metal's
     /// colour; see [`super::visibility`]): a parameter moves at
     /// `held_step + (1 - held_step) * share` of the step, `share` being how
-    /// much of its effect is diffuse colour. 1 moves every parameter alike.
+    /// much of its effect is diffuse colour. Below 1, metal parts (see
+    /// [`super::visibility::is_metal`]) are also left as matched: not
+    /// fitted, not searched for another scale or placement, and their
+    /// pixels do not move the lights. 1 moves every parameter alike.
     pub held_step: f32,
     /// Whether the references' white balance and exposure are taken into
     /// the lights before the fit (see [`super::balance`]).

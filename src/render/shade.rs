@@ -437,6 +437,13 @@ pub fn display(l: f32) -> (f32, f32) {
     }
 }
 
+/// Linear radiance of a display value in `[0, 1)`: the inverse of
+/// [`display`] below its clip.
+#[inline]
+pub fn linear(v: f32) -> f32 {
+    v.max(0.0).powf(GAMMA)
+}
+
 impl Shaded {
     /// Writes the display values of the shaded pixels into `image`
     /// (`width * height * 3`, row-major RGB), leaving the others as they are.

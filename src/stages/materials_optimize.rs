@@ -119,7 +119,7 @@ crate::stage_params! {
         pub placement_steps: usize = FitOptions::default().placement_steps,
         /// Their size, in normalised units.
         pub placement_step: f32 = FitOptions::default().placement_step,
-        /// Step of a parameter one view cannot show (gloss, metalness, relief, a metal's colour), as a fraction of the step; 1: every parameter alike.
+        /// Step of a parameter one view cannot show (gloss, metalness, relief, a metal's colour), as a fraction of the step; below 1, metal parts are also left as matched; 1: every parameter alike.
         pub held_step: f32 = FitOptions::default().held_step,
         /// Whether the references' white balance and exposure (one RGB gain, a median over parts) are taken into the lights before the fit.
         pub white_balance: bool = FitOptions::default().white_balance,
